@@ -1,0 +1,22 @@
+# python -m vmc_torch.train: train S networks in one pass, checkpoint, evaluate (§5.2-5.3.1).
+defaults:
+  - train_schema
+  - robot: powercube
+  - camera: default
+  - plant: default
+  - model: sc_paper
+  - _self_
+
+n_seeds: 1
+seed: 0
+device: cpu
+dtype: float32
+
+hydra:
+  run:
+    dir: outputs/${model.name}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/${model.name}/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: seed=${seed}
+  job:
+    chdir: false

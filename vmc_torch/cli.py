@@ -1,0 +1,53 @@
+"""What every entry point shares: Hydra start-up on the shipped conf/, one-line errors, devices."""
+from __future__ import annotations
+
+import functools
+import sys
+from typing import Callable
+
+import torch
+
+from .errors import ConfigError, VmcError
+from .paths import conf_dir
+
+DTYPES = {"float32": torch.float32, "float64": torch.float64}
+
+
+def entry_point(config_name: str) -> Callable:
+    """`@entry_point("train")` = `@hydra.main` on the shipped conf/ (found from any working
+    directory) with bad input reported as one line `error: ...` and exit status 2."""
+    import hydra
+
+    from . import config  # noqa: F401  (registers the structured-config schemas)
+
+    def wrap(task: Callable) -> Callable:
+        @functools.wraps(task)
+        def guarded(cfg):
+            try:
+                return task(cfg)
+            except VmcError as err:
+                print(f"error: {err}", file=sys.stderr)
+                sys.exit(2)
+
+        return hydra.main(config_path=str(conf_dir()), config_name=config_name, version_base="1.3")(guarded)
+
+    return wrap
+
+
+def resolve_device(name: str) -> torch.device:
+    """'cpu' | 'cuda' | 'cuda:N' -> torch.device, refusing one that is not available here."""
+    try:
+        device = torch.device(name)
+    except (RuntimeError, TypeError):
+        raise ConfigError(f"device must be cpu or cuda[:N], got {name!r}") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"device {name!r} is not available (no CUDA device on this machine); use device=cpu")
+    if device.type not in ("cpu", "cuda"):
+        raise ConfigError(f"device must be cpu or cuda[:N], got {name!r}")
+    return device
+
+
+def resolve_dtype(name: str) -> torch.dtype:
+    if name not in DTYPES:
+        raise ConfigError(f"dtype must be one of {sorted(DTYPES)}, got {name!r}")
+    return DTYPES[name]

@@ -1,0 +1,152 @@
+"""Structured-config schemas (typed Hydra overrides) and the one range-validation step.
+
+Only the entry points read config; library functions take plain arguments.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, List, Optional
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING
+
+from .errors import ConfigError
+
+
+@dataclass
+class RobotConf:
+    urdf: str = "powercube.urdf"  # a path, or a file shipped in urdf/
+    end_link: str = "tool"
+    learned_joints: Optional[List[str]] = None  # default: joints 1-6 of a 7-joint arm, else all
+
+
+@dataclass
+class CameraConf:
+    cameras: List[Any] = MISSING  # two camera entries, see vmc_torch.camera.TsaiCamera.from_config
+
+
+@dataclass
+class PlantConf:
+    box_lo: List[float] = field(default_factory=lambda: [-0.3, 0.3, 0.0])  # m
+    box_hi: List[float] = field(default_factory=lambda: [0.3, 0.8, 0.5])  # m
+    noise_px: float = 0.0  # Gaussian centroid noise, px
+    round_px: bool = False  # round measurements to whole pixels
+
+
+@dataclass
+class PlantApp:
+    """`python -m vmc_torch.plant`: describe the arm and rig, measure the workspace fraction."""
+
+    robot: RobotConf = field(default_factory=RobotConf)
+    camera: CameraConf = field(default_factory=CameraConf)
+    plant: PlantConf = field(default_factory=PlantConf)
+    device: str = "cpu"
+    dtype: str = "float32"
+    seed: int = 0
+    n_draws: int = 200_000
+
+
+@dataclass
+class ModelConf:
+    """One schema for every learner (each reads the fields it needs); see conf/model/*.yaml."""
+
+    name: str = "sc_paper"
+    lattice: List[int] = field(default_factory=lambda: [7, 7, 7])
+    schedule: str = "exponential"  # Eq. (16)
+    eta_w: List[float] = field(default_factory=lambda: [1.0, 0.1])  # [init, final]
+    eta_t: List[float] = field(default_factory=lambda: [0.5, 0.5])
+    eta_a: List[float] = field(default_factory=lambda: [0.9, 0.9])
+    sigma: List[float] = field(default_factory=lambda: [3.0, 1.5])
+    limiter: bool = True  # hard limiter on every commanded joint vector
+    a_init_scale: float = 0.1  # initial A ~ U(-a, a), normalised units
+    # sub-clustering (sc_paper)
+    K: float = 1.0  # §5.2
+    sigma_sub: float = 0.1  # sigma_t of Eq. (22)
+    capacity: int = 48  # initial bank size C (grown when needed)
+    a_init: str = "nearest"  # a new sub-cluster's A: nearest | random
+
+
+@dataclass
+class DataConf:
+    n_train: int = 50_000  # §5.2
+
+
+@dataclass
+class EvalConf:
+    n_test: int = 20_000  # §5.3.1
+    fine_steps: int = 5  # fine movements after the coarse one, Eq. (28)
+    report_step: int = 1  # the step results.json headlines (Table III: coarse + one fine)
+    criteria: List[str] = field(default_factory=lambda: ["la", "ma", "mc"])
+    seed: int = 12345  # test targets are the same for every training seed
+    chunk: int = 8192  # targets x seeds per batch
+
+
+@dataclass
+class LogConf:
+    every: int = 500  # steps between TensorBoard points
+    tensorboard: bool = True
+    figures: bool = True
+    progress: bool = True
+
+
+@dataclass
+class TrainApp:
+    """`python -m vmc_torch.train`: train, checkpoint, evaluate on isolated targets."""
+
+    robot: RobotConf = field(default_factory=RobotConf)
+    camera: CameraConf = field(default_factory=CameraConf)
+    plant: PlantConf = field(default_factory=PlantConf)
+    model: ModelConf = field(default_factory=ModelConf)
+    data: DataConf = field(default_factory=DataConf)
+    eval: EvalConf = field(default_factory=EvalConf)
+    log: LogConf = field(default_factory=LogConf)
+    n_seeds: int = 1
+    seed: int = 0
+    device: str = "cpu"
+    dtype: str = "float32"
+
+
+def register() -> None:
+    cs = ConfigStore.instance()
+    cs.store(name="plant_schema", node=PlantApp)
+    cs.store(name="train_schema", node=TrainApp)
+
+
+def check_positive(name: str, value, minimum=1) -> None:
+    if value < minimum:
+        raise ConfigError(f"{name} must be >= {minimum}, got {value}")
+
+
+def validate_plant_app(cfg) -> None:
+    check_positive("n_draws", cfg.n_draws)
+
+
+def validate_train_app(cfg) -> None:
+    """Range checks the types cannot express; one line naming the value."""
+    check_positive("n_seeds", cfg.n_seeds)
+    check_positive("data.n_train", cfg.data.n_train)
+    check_positive("eval.n_test", cfg.eval.n_test)
+    check_positive("eval.fine_steps", cfg.eval.fine_steps, minimum=0)
+    check_positive("eval.report_step", cfg.eval.report_step, minimum=0)
+    check_positive("eval.chunk", cfg.eval.chunk)
+    check_positive("log.every", cfg.log.every)
+    if cfg.seed < 0:
+        raise ConfigError(f"seed must be >= 0, got {cfg.seed}")
+    m = cfg.model
+    if len(m.lattice) != 3 or any(s < 2 for s in m.lattice):
+        raise ConfigError(f"model.lattice must be 3 sides each >= 2, got {list(m.lattice)}")
+    if not m.K > 0:
+        raise ConfigError(f"model.K must be > 0 (normalised joint distance), got {m.K}")
+    check_positive("model.capacity", m.capacity)
+    for name in ("eta_w", "eta_t", "eta_a", "sigma"):
+        pair = list(getattr(m, name))
+        if len(pair) != 2 or not all(v > 0 for v in pair):
+            raise ConfigError(f"model.{name} must be [init, final] with both > 0, got {pair}")
+    from .criteria import CRITERIA
+
+    for c in cfg.eval.criteria:
+        if c not in CRITERIA:
+            raise ConfigError(f"criterion {c!r} not supported. Available: {', '.join(CRITERIA)}")
+
+
+register()

@@ -1,0 +1,192 @@
+"""What the two learners share: the plant seen in normalised units, the lattice and schedules,
+the winner search Eq. (6), the weight update Eq. (13), the training loop and the reach loop.
+
+Learner state is one dict of tensors with a leading seed axis S (it moves and saves as a whole).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Dict, List, Optional
+
+import torch
+
+from ..criteria import Criterion
+from ..errors import CheckpointError, ConfigError, DataError, check_last_dim
+from ..lattice import Lattice, Schedules
+
+
+class UnitPlant:
+    """The plant in the learners' units: theta in [-1, 1] at the joint limits, u in [-1, 1] inside
+    the images (paper §5.1). `limiter=True` clamps every command to the limits (a hard limiter)."""
+
+    def __init__(self, plant, limiter: bool = True, generator: Optional[torch.Generator] = None):
+        self.plant = plant
+        self.norm = plant.normaliser
+        self.limiter = limiter
+        self.generator = generator  # sensor noise stream, if the plant has noise
+
+    def command(self, theta_unit: torch.Tensor):
+        """-> (the command actually sent [..., 6], whether it left the limits [...] bool)."""
+        outside = (theta_unit.abs() > 1).any(dim=-1)
+        if self.limiter:
+            theta_unit = theta_unit.clamp(-1.0, 1.0)
+        return theta_unit, outside
+
+    def observe(self, theta_unit: torch.Tensor):
+        """Move the arm to theta_unit [..., 6] (already commanded) and look: -> (u_unit [..., 4], x [..., 3] m)."""
+        theta = self.norm.theta_from_unit(theta_unit)
+        x = self.plant.position(theta)
+        u = self.plant.add_noise(self.plant.rig.project(x), self.generator)
+        return self.norm.u_to_unit(u), x
+
+
+@dataclass
+class ReachResult:
+    """One reach per target: coarse move then k fine moves (Eqs. 27-28 / 7-8).
+
+    theta [k+1, ..., 6] commanded joint vectors (unit); v [k+1, ..., 4] seen positions (unit);
+    x [k+1, ..., 3] m reached positions; outside [k+1, ...] bool: the network's output left the
+    limits (the limiter acted, or would have).
+    """
+
+    theta: torch.Tensor
+    v: torch.Tensor
+    x: torch.Tensor
+    outside: torch.Tensor
+
+
+class Learner:
+    """Base of KSOM and SubclusterSOM.  Subclasses define `init_state`, `train_step`, `query`."""
+
+    name = "base"
+
+    def __init__(self, lattice: Lattice, n_seeds: int, schedules: Schedules, n_joints: int = 6,
+                 device="cpu", dtype=torch.float32):
+        if n_seeds < 1:
+            raise ConfigError(f"n_seeds must be >= 1, got {n_seeds}")
+        self.lattice = lattice.to(device=device, dtype=dtype)
+        self.n_seeds = n_seeds
+        self.n_joints = n_joints
+        self.schedules = schedules
+        self.device = torch.device(device)
+        self.dtype = dtype
+        self.state: Dict[str, torch.Tensor] = {}
+        self.seeds = torch.arange(n_seeds, device=self.device)  # [S] for gathering per seed
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> Dict[str, torch.Tensor]:
+        return dict(self.state)
+
+    def load_state_dict(self, state: Dict[str, torch.Tensor]) -> None:
+        expected = self.state_shapes()
+        for key, shape in expected.items():
+            if key not in state:
+                raise CheckpointError(f"checkpoint lacks tensor {key!r} of a {self.name} learner")
+            got = tuple(state[key].shape)
+            if len(got) != len(shape) or any(e is not None and e != g for e, g in zip(shape, got)):
+                raise CheckpointError(f"checkpoint tensor {key!r} has shape {list(got)}, expected "
+                                      f"{[e if e is not None else '*' for e in shape]} for this {self.name} learner")
+        self.state = {k: state[k].to(device=self.device, dtype=self.dtype if state[k].is_floating_point() else None)
+                      for k in expected}
+
+    def state_shapes(self) -> Dict[str, tuple]:
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ shared pieces of the rules
+    def winner(self, u: torch.Tensor) -> torch.Tensor:
+        """Eq. (6): mu = argmin_gamma ||u_t - w_gamma||.  u [S, T, 4] -> mu [S, T]."""
+        w = self.state["w"]  # [S, L, 4]
+        d2 = (w.square().sum(-1).unsqueeze(1)  # [S, 1, L]
+              - 2 * torch.bmm(u, w.transpose(1, 2)))  # [S, T, L]; ||u||^2 is the same for every gamma
+        return d2.argmin(dim=-1)
+
+    def update_weights(self, u: torch.Tensor, h: torch.Tensor, eta_w) -> None:
+        """Eq. (13): w_gamma <- w_gamma + eta_w h_gamma (u_t - w_gamma).  u [S, 4], h [S, L]."""
+        w = self.state["w"]
+        self.state["w"] = w + eta_w * h.unsqueeze(-1) * (u.unsqueeze(1) - w)
+
+    def gather_neuron(self, key: str, mu: torch.Tensor) -> torch.Tensor:
+        """state[key][s, mu[s, ...]]: mu [S, ...] -> [S, ..., *rest]."""
+        idx = self.seeds.view(-1, *([1] * (mu.dim() - 1)))
+        return self.state[key][idx, mu]
+
+    # ------------------------------------------------------------------ training
+    def steps_until_check(self, remaining: int) -> int:
+        """How many steps can run before the next host-side check (bank capacity).  Default: all."""
+        return remaining
+
+    def fit(self, u_train: torch.Tensor, theta_train: torch.Tensor, plant: UnitPlant,
+            x_train: Optional[torch.Tensor] = None,
+            on_log: Optional[Callable[[int, Dict[str, torch.Tensor]], None]] = None, log_every: int = 1000,
+            progress=None, t_offset: int = 0) -> None:
+        """Train on the data streams u_train [S, N, 4], theta_train [S, N, 6] (unit), one sample per
+        seed per step.  on_log(t, means) gets per-seed running means [S] every log_every steps:
+        err_px (the step's fine move vs its target) and, given x_train [S, N, 3] m, err_mm."""
+        check_last_dim(u_train, 4, "u_train")
+        check_last_dim(theta_train, self.n_joints, "theta_train")
+        S, N = u_train.shape[:2]
+        if S != self.n_seeds:
+            raise DataError(f"u_train has {S} seeds, the learner has {self.n_seeds}")
+        u_half = plant.norm.u_half.to(u_train)
+        running: Dict[str, torch.Tensor] = {}
+        t, next_check = 0, 0
+        while t < N:
+            if t == next_check:
+                next_check = t + max(1, self.steps_until_check(N - t))
+            u_t = u_train[:, t]
+            stats = self.train_step(torch.tensor(float(t + t_offset), device=self.device, dtype=self.dtype),
+                                    u_t, theta_train[:, t], plant)
+            if on_log is not None:
+                logged = {"err_px": ((stats.pop("v1") - u_t) * u_half).norm(dim=-1)}
+                x1 = stats.pop("x1")
+                if x_train is not None:
+                    logged["err_mm"] = 1000 * (x1 - x_train[:, t]).norm(dim=-1)
+                logged.update(stats)
+                for k, v in logged.items():
+                    running[k] = running.get(k, 0) + v
+            t += 1
+            if progress is not None:
+                progress.update(1)
+            if on_log is not None and (t % log_every == 0 or t == N):
+                n = log_every if t % log_every == 0 else t % log_every
+                on_log(t + t_offset, {k: v / n for k, v in running.items()})
+                running = {}
+
+    def train_step(self, t, u_t, theta_t, plant: UnitPlant) -> Dict[str, torch.Tensor]:
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ solving
+    def query(self, u: torch.Tensor, criterion: Criterion, theta_current: Optional[torch.Tensor]):
+        """u [S, T, 4] unit -> (theta0 [S, T, 6] coarse output, A [S, T, 6, 4] for the fine moves)."""
+        raise NotImplementedError
+
+    def reach(self, u: torch.Tensor, plant: UnitPlant, criterion: Criterion = "la",
+              theta_current: Optional[torch.Tensor] = None, fine_steps: int = 1) -> ReachResult:
+        """The coarse move Eq. (27) then fine moves Eq. (28) (KSOM: Eqs. 7-8), through the plant.
+
+        u [S, T, 4] unit targets; theta_current [S, T, 6] unit (lazy arm).  Commands pass the
+        plant's limiter; `outside` records where the network asked for more than the limits.
+        """
+        if fine_steps < 0:
+            raise ConfigError(f"fine_steps must be >= 0, got {fine_steps}")
+        theta0, A = self.query(u, criterion, theta_current)
+        thetas, vs, xs, outs = [], [], [], []
+        theta, outside = plant.command(theta0)
+        for k in range(fine_steps + 1):
+            if k > 0:
+                theta, outside = plant.command(theta + (A @ (u - v).unsqueeze(-1)).squeeze(-1))
+            v, x = plant.observe(theta)
+            thetas.append(theta)
+            vs.append(v)
+            xs.append(x)
+            outs.append(outside)
+        return ReachResult(torch.stack(thetas), torch.stack(vs), torch.stack(xs), torch.stack(outs))
+
+
+def uniform(shape, generator: torch.Generator, low: float, high: float, device, dtype) -> torch.Tensor:
+    return low + (high - low) * torch.rand(shape, generator=generator, device=device, dtype=dtype)
+
+
+def per_seed(draw: Callable[[torch.Generator], torch.Tensor], generators: List[torch.Generator]) -> torch.Tensor:
+    """Stack one draw per seed, each from its own generator: [S, ...] (initialisation only)."""
+    return torch.stack([draw(g) for g in generators])

@@ -1,0 +1,91 @@
+"""The standard SOM visual-motor controller (paper §3; Martinetz/Ritter/Schulten, Walter/Schulten).
+
+Each neuron gamma holds (w_gamma [4], theta_gamma [6], A_gamma [6, 4]); the output is the
+neighbourhood-weighted average of the neurons' linear maps, Eqs. (7)-(8); learning follows
+Eqs. (9)-(15). Every quantity is in the normalised units of §5.1.
+"""
+from __future__ import annotations
+
+from typing import Dict, List, Optional
+
+import torch
+
+from ..criteria import Criterion
+from ..lattice import Lattice, Schedules
+from .base import Learner, UnitPlant, per_seed, uniform
+
+EPS_DV2 = 1e-12  # Eq. (12) guard: no Jacobian step when the fine move was not seen to move
+
+
+class KSOM(Learner):
+    """State: w [S, L, 4], theta [S, L, 6], A [S, L, 6, 4] (normalised units)."""
+
+    name = "ksom"
+
+    def __init__(self, lattice: Lattice, n_seeds: int, schedules: Schedules, n_joints: int = 6,
+                 a_init_scale: float = 0.1, device="cpu", dtype=torch.float32):
+        super().__init__(lattice, n_seeds, schedules, n_joints, device, dtype)
+        self.a_init_scale = a_init_scale
+
+    def state_shapes(self):
+        S, L, n = self.n_seeds, self.lattice.size, self.n_joints
+        return {"w": (S, L, 4), "theta": (S, L, n), "A": (S, L, n, 4)}
+
+    def init_state(self, generators: List[torch.Generator]) -> None:
+        """Random initial conditions, one generator per seed: w, theta ~ U(-1, 1), A ~ U(-a, a)
+        (the paper only says "random initialisation", §5.3.1)."""
+        L, n, a, dev, dt = self.lattice.size, self.n_joints, self.a_init_scale, self.device, self.dtype
+        self.state = {
+            "w": per_seed(lambda g: uniform((L, 4), g, -1, 1, dev, dt), generators),
+            "theta": per_seed(lambda g: uniform((L, n), g, -1, 1, dev, dt), generators),
+            "A": per_seed(lambda g: uniform((L, n, 4), g, -a, a, dev, dt), generators),
+        }
+
+    def blend(self, h: torch.Tensor):
+        """Neighbourhood averages for h [S, T, L]: (sum h (theta - A w) / s [S, T, 6], sum h A / s [S, T, 6, 4])."""
+        theta, A, w = self.state["theta"], self.state["A"], self.state["w"]
+        S, L, n = theta.shape
+        s = h.sum(-1, keepdim=True)  # [S, T, 1]
+        offset = theta - (A @ w.unsqueeze(-1)).squeeze(-1)  # theta_gamma - A_gamma w_gamma, [S, L, 6]
+        b = torch.bmm(h, offset) / s  # [S, T, 6]
+        A_bar = (torch.bmm(h, A.reshape(S, L, n * 4)) / s).reshape(*h.shape[:2], n, 4)  # [S, T, 6, 4]
+        return b, A_bar
+
+    def train_step(self, t, u_t, theta_t, plant: UnitPlant) -> Dict[str, torch.Tensor]:
+        """One sample per seed: u_t [S, 4] (theta_t is not used: the SOM learns from its own moves)."""
+        lr = self.schedules.values(t)
+        mu = self.winner(u_t.unsqueeze(1))[:, 0]  # Eq. (6), [S]
+        h = self.lattice.neighbourhood(mu, lr["sigma"])  # [S, L], h_gamma of Eq. (7)
+        b, A_bar = self.blend(h.unsqueeze(1))
+        b, A_bar = b[:, 0], A_bar[:, 0]  # [S, 6], [S, 6, 4]
+        mv = lambda M, v: (M @ v.unsqueeze(-1)).squeeze(-1)
+        theta0, _ = plant.command(b + mv(A_bar, u_t))  # Eq. (7), coarse
+        v0, _ = plant.observe(theta0)
+        theta1, _ = plant.command(theta0 + mv(A_bar, u_t - v0))  # Eq. (8), fine
+        v1, x1 = plant.observe(theta1)
+        dv = v1 - v0  # Eq. (9)
+        dtheta_out = theta1 - theta0  # Eq. (10)
+        s = h.sum(-1, keepdim=True)  # [S, 1]
+        hs = (h / s).unsqueeze(-1)  # h_gamma / s, [S, L, 1]
+        # Eq. (11): the bracket is the same vector for every gamma
+        e_theta = theta0 - (b + mv(A_bar, v0))  # [S, 6]
+        d_theta = hs * e_theta.unsqueeze(1)  # [S, L, 6]
+        # Eq. (12), guarded where ||dv||^2 is tiny
+        dv2 = dv.square().sum(-1)  # [S]
+        gain = torch.where(dv2 > EPS_DV2, 1.0 / dv2.clamp_min(EPS_DV2), torch.zeros_like(dv2))
+        e_A = dtheta_out - mv(A_bar, dv)  # [S, 6]
+        d_A = (hs * gain.view(-1, 1, 1)).unsqueeze(-1) * (e_A.unsqueeze(-1) * dv.unsqueeze(-2)).unsqueeze(1)
+        # Eqs. (13)-(15), all from the parameters before this step
+        self.update_weights(u_t, h, lr["eta_w"])
+        self.state["theta"] = self.state["theta"] + lr["eta_t"] * d_theta
+        self.state["A"] = self.state["A"] + lr["eta_a"] * d_A
+        return {"v1": v1, "x1": x1}
+
+    def query(self, u: torch.Tensor, criterion: Criterion = "la", theta_current: Optional[torch.Tensor] = None):
+        """Eqs. (6)-(7): one answer per target (the criterion does not apply: no redundancy kept)."""
+        mu = self.winner(u)  # [S, T]
+        sigma = self.schedules.pairs["sigma"][1]  # final spread
+        h = self.lattice.neighbourhood(mu, sigma)  # [S, T, L]
+        b, A_bar = self.blend(h)
+        theta0 = b + (A_bar @ u.unsqueeze(-1)).squeeze(-1)
+        return theta0, A_bar

@@ -1,0 +1,228 @@
+"""The redundancy-preserving SOM with sub-clustering in joint space (paper §4.2-4.5).
+
+Each neuron gamma holds w_gamma [4] and a variable number N_gamma of joint sub-clusters
+(theta_gamma^j [6], A_gamma^j [6, 4]) in padded banks: theta [S, L, C, 6], A [S, L, C, 6, 4],
+count [S, L] (slot j is live where j < count). Cases I / II(b) / II(c) of step (4) are masks.
+"""
+from __future__ import annotations
+
+from typing import Dict, List, Optional
+
+import torch
+
+from ..criteria import Candidates, Criterion, choose, condition_number
+from ..errors import ConfigError
+from ..lattice import Lattice, Schedules
+from .base import Learner, UnitPlant, per_seed, uniform
+
+EPS_DV2 = 1e-12  # Eq. (26) guard: no Jacobian step when the fine move was not seen to move
+A_INIT = ("nearest", "random")
+
+
+def _mv(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    return (M @ v.unsqueeze(-1)).squeeze(-1)
+
+
+class SubclusterSOM(Learner):
+    """§4.2 as written (`model=sc_paper`).
+
+    K: creation threshold in normalised joint space (§5.2: 1.0); sigma_sub: spread sigma_t of the
+    index neighbourhood h_beta_j of Eq. (22); capacity: initial bank size C (grown, never dropped);
+    a_init: how a new sub-cluster's A starts (the paper is silent): "nearest" copies A of the
+    neuron's nearest sub-cluster beta of Eq. (21), its first one takes the neuron's random initial
+    A; "random" always takes the neuron's random initial A.
+    """
+
+    name = "sc_paper"
+
+    def __init__(self, lattice: Lattice, n_seeds: int, schedules: Schedules, n_joints: int = 6,
+                 K: float = 1.0, sigma_sub: float = 0.1, capacity: int = 48, a_init: str = "nearest",
+                 a_init_scale: float = 0.1, min_headroom: int = 8, device="cpu", dtype=torch.float32):
+        super().__init__(lattice, n_seeds, schedules, n_joints, device, dtype)
+        if not K > 0:
+            raise ConfigError(f"model.K must be > 0 (normalised joint distance), got {K}")
+        if not sigma_sub > 0:
+            raise ConfigError(f"model.sigma_sub must be > 0, got {sigma_sub}")
+        if capacity < 1:
+            raise ConfigError(f"model.capacity must be >= 1, got {capacity}")
+        if a_init not in A_INIT:
+            raise ConfigError(f"model.a_init {a_init!r} not supported. Available: {', '.join(A_INIT)}")
+        self.K, self.sigma_sub, self.capacity = float(K), float(sigma_sub), int(capacity)
+        self.a_init, self.a_init_scale, self.min_headroom = a_init, a_init_scale, int(min_headroom)
+        self._cond: Optional[torch.Tensor] = None  # cache of cond(A) [S, L, C] for criterion mc
+
+    def state_shapes(self):
+        S, L, n = self.n_seeds, self.lattice.size, self.n_joints
+        return {"w": (S, L, 4), "theta": (S, L, None, n), "A": (S, L, None, n, 4), "count": (S, L),
+                "A0": (S, L, n, 4)}
+
+    def load_state_dict(self, state) -> None:
+        super().load_state_dict(state)
+        self.capacity = self.state["theta"].shape[2]
+        self._cond = None
+
+    def init_state(self, generators: List[torch.Generator]) -> None:
+        """w ~ U(-1, 1); empty banks; each neuron's initial A ~ U(-a, a) (one generator per seed)."""
+        S, L, n, C, a = self.n_seeds, self.lattice.size, self.n_joints, self.capacity, self.a_init_scale
+        dev, dt = self.device, self.dtype
+        self.state = {
+            "w": per_seed(lambda g: uniform((L, 4), g, -1, 1, dev, dt), generators),
+            "A0": per_seed(lambda g: uniform((L, n, 4), g, -a, a, dev, dt), generators),
+            "theta": torch.zeros(S, L, C, n, device=dev, dtype=dt),
+            "A": torch.zeros(S, L, C, n, 4, device=dev, dtype=dt),
+            "count": torch.zeros(S, L, device=dev, dtype=torch.long),
+        }
+        self._cond = None
+
+    # ------------------------------------------------------------------ capacity
+    def steps_until_check(self, remaining: int) -> int:
+        """A step adds at most one sub-cluster per seed, so `C - max(count)` steps are safe; grow
+        the banks (x1.5) when fewer than min_headroom are left.  One host sync per check."""
+        most = int(self.state["count"].max())
+        if self.capacity - most < self.min_headroom:
+            self.grow(max(self.capacity * 3 // 2, most + 2 * self.min_headroom))
+            most = int(self.state["count"].max())
+        return min(remaining, self.capacity - most)
+
+    def grow(self, capacity: int) -> None:
+        """Pad the banks to `capacity` slots (live sub-clusters are kept as they are)."""
+        extra = capacity - self.capacity
+        if extra <= 0:
+            return
+        for key in ("theta", "A"):
+            bank = self.state[key]
+            pad = torch.zeros(*bank.shape[:2], extra, *bank.shape[3:], device=bank.device, dtype=bank.dtype)
+            self.state[key] = torch.cat([bank, pad], dim=2)
+        self.capacity = capacity
+        self._cond = None
+
+    # ------------------------------------------------------------------ training, §4.2 steps 3-7
+    def train_step(self, t, u_t, theta_t, plant: UnitPlant) -> Dict[str, torch.Tensor]:
+        """One sample (u_t [S, 4], theta_t [S, 6], unit) per seed."""
+        lr = self.schedules.values(t)
+        S, C = self.n_seeds, self.capacity
+        slot = torch.arange(C, device=self.device)  # [C]
+        # step 3: clustering in the input space, Eqs. (6) and (13)
+        mu = self.winner(u_t.unsqueeze(1))[:, 0]  # [S]
+        self.update_weights(u_t, self.lattice.neighbourhood(mu, lr["sigma"]), lr["eta_w"])
+        # step 4: clustering in the output space
+        th = self.gather_neuron("theta", mu)  # [S, C, 6]
+        A = self.gather_neuron("A", mu)  # [S, C, 6, 4]
+        N = self.gather_neuron("count", mu)  # [S]
+        live = slot < N.unsqueeze(-1)  # [S, C]
+        d = (th - theta_t.unsqueeze(1)).norm(dim=-1).masked_fill(~live, float("inf"))
+        d_min, beta = d.min(dim=-1)  # Eq. (21)
+        create = d_min >= self.K  # Case I (N = 0: d_min = inf) and Case II(c); d_min = K creates
+        # Case II(b), Eq. (22): h_beta_j = exp(-(beta - j)^2 / (2 sigma_t^2)) over live slots
+        h_sub = torch.exp(-(beta.unsqueeze(-1) - slot).to(self.dtype).square() / (2 * self.sigma_sub ** 2))
+        h_sub = h_sub * (live & ~create.unsqueeze(-1))
+        th = th + lr["eta_t"] * h_sub.unsqueeze(-1) * (theta_t.unsqueeze(1) - th)
+        # Case I / II(c): theta_t becomes centre N_mu + 1
+        new = (slot == N.unsqueeze(-1)) & create.unsqueeze(-1)  # [S, C]
+        A0 = self.gather_neuron("A0", mu)  # [S, 6, 4]
+        if self.a_init == "nearest":
+            A_near = A[self.seeds, beta]  # [S, 6, 4]
+            A0 = torch.where((N > 0).view(-1, 1, 1), A_near, A0)
+        th = torch.where(new.unsqueeze(-1), theta_t.unsqueeze(1), th)
+        A = torch.where(new.view(S, C, 1, 1), A0.unsqueeze(1), A)
+        N = N + create.long()
+        live = slot < N.unsqueeze(-1)
+        # step 5: coarse movements of every sub-cluster, Eq. (23), w_mu after Eq. (13)
+        w_mu = self.gather_neuron("w", mu)  # [S, 4]
+        theta0, _ = plant.command(th + _mv(A, (u_t - w_mu).unsqueeze(1)))  # [S, C, 6]
+        v0, _ = plant.observe(theta0)
+        # step 6: fine movements, Eq. (24)
+        theta1, _ = plant.command(theta0 + _mv(A, u_t.unsqueeze(1) - v0))
+        v1, x1 = plant.observe(theta1)
+        # step 7: Jacobian update, Eqs. (25)-(26), guarded where ||dv||^2 is tiny
+        dv = v1 - v0
+        dtheta = theta1 - theta0
+        dv2 = dv.square().sum(-1)  # [S, C]
+        gain = torch.where(live & (dv2 > EPS_DV2), lr["eta_a"] / dv2.clamp_min(EPS_DV2), torch.zeros_like(dv2))
+        A = A + gain.view(S, C, 1, 1) * (dtheta - _mv(A, dv)).unsqueeze(-1) * dv.unsqueeze(-2)
+        # write the winner's bank back (one neuron per seed)
+        self.state["theta"][self.seeds, mu] = th
+        self.state["A"][self.seeds, mu] = A
+        self.state["count"][self.seeds, mu] = N
+        self._cond = None
+        # the sub-cluster this sample fell into: beta, or the new one
+        j = torch.where(create, N - 1, beta)
+        return {"v1": v1[self.seeds, j], "x1": x1[self.seeds, j]}
+
+    # ------------------------------------------------------------------ solving, §4.3-4.5
+    def cond(self) -> torch.Tensor:
+        """cond(A_gamma^j) [S, L, C] (cached until the banks change)."""
+        if self._cond is None:
+            self._cond = condition_number(self.state["A"])
+        return self._cond
+
+    def winner_live(self, u: torch.Tensor) -> torch.Tensor:
+        """Eq. (6) over neurons that hold at least one sub-cluster (others have no answer)."""
+        w = self.state["w"]
+        d2 = w.square().sum(-1).unsqueeze(1) - 2 * torch.bmm(u, w.transpose(1, 2))  # [S, T, L]
+        dead = (self.state["count"] == 0).unsqueeze(1)
+        return d2.masked_fill(dead, float("inf")).argmin(dim=-1)
+
+    def candidates(self, u: torch.Tensor, theta_current: Optional[torch.Tensor] = None):
+        """Every answer of the winner: u [S, T, 4] -> (Candidates with [S, T, C, ...], mu [S, T])."""
+        mu = self.winner_live(u)
+        th = self.gather_neuron("theta", mu)  # [S, T, C, 6]
+        A = self.gather_neuron("A", mu)  # [S, T, C, 6, 4]
+        w_mu = self.gather_neuron("w", mu)  # [S, T, 4]
+        mask = torch.arange(self.capacity, device=self.device) < self.gather_neuron("count", mu).unsqueeze(-1)
+        theta0 = th + _mv(A, (u - w_mu).unsqueeze(-2))  # Eq. (23)/(27)
+        cond = self.cond()[self.seeds.view(-1, 1), mu]  # [S, T, C]
+        return Candidates(th, theta0, A, mask, cond, theta_current), mu
+
+    def query(self, u: torch.Tensor, criterion: Criterion = "la", theta_current: Optional[torch.Tensor] = None):
+        """Eq. (27): the chosen sub-cluster beta's coarse output and its A (for Eq. (28))."""
+        c, _ = self.candidates(u, theta_current)
+        beta = choose(c, criterion)  # [S, T]
+        pick = lambda x: torch.gather(x, 2, beta.view(*beta.shape, 1, *([1] * (x.dim() - 3))).expand(
+            *beta.shape, 1, *x.shape[3:])).squeeze(2)
+        return pick(c.theta0), pick(c.A)
+
+    def query_neighbourhood(self, u: torch.Tensor, criterion: Criterion = "la",
+                            theta_current: Optional[torch.Tensor] = None, sigma: float = 1.0, radius: int = 1):
+        """Eqs. (32)-(33): average over the winner's lattice neighbours (within `radius` per axis)
+        of each neighbour's chosen sub-cluster, keeping only those *similar* to the winner's
+        choice (||theta_gamma^beta(gamma) - theta_mu^beta|| < K, §4.5); h_gamma = exp(-||gamma-mu||^2/sigma^2)."""
+        mu = self.winner_live(u)  # [S, T]
+        nbr, nbr_ok = self._neighbours(radius)  # [L, M], [L, M]
+        gam = nbr[mu]  # [S, T, M]
+        ok = nbr_ok[mu] & (self.state["count"][self.seeds.view(-1, 1, 1), gam] > 0)
+        S, T, M = gam.shape
+        idx = self.seeds.view(-1, 1, 1)
+        th = self.state["theta"][idx, gam]  # [S, T, M, C, 6]
+        mask = torch.arange(self.capacity, device=self.device) < self.state["count"][idx, gam].unsqueeze(-1)
+        tc = None if theta_current is None else theta_current.unsqueeze(2).expand(S, T, M, -1)
+        c = Candidates(th, th, None, mask, self.cond()[idx, gam], tc)
+        beta = choose(c, criterion)  # [S, T, M]
+        th_b = torch.gather(th, 3, beta[..., None, None].expand(S, T, M, 1, th.shape[-1])).squeeze(3)
+        A_b = self.state["A"][idx, gam, beta]  # [S, T, M, 6, 4]
+        centre = (nbr[mu] == mu.unsqueeze(-1))  # the winner itself
+        th_mu = (th_b * centre.unsqueeze(-1)).sum(2, keepdim=True)
+        similar = ok & (((th_b - th_mu).norm(dim=-1) < self.K) | centre)
+        d2 = self.lattice.dist2[mu.unsqueeze(-1), gam]  # [S, T, M]
+        h = torch.exp(-d2 / sigma ** 2) * similar
+        h = h / h.sum(-1, keepdim=True)
+        w_g = self.state["w"][idx, gam]  # [S, T, M, 4]
+        theta0 = (h.unsqueeze(-1) * (th_b + _mv(A_b, u.unsqueeze(2) - w_g))).sum(2)  # Eq. (32)
+        A_avg = (h[..., None, None] * A_b).sum(2)  # the fine-move map of Eq. (33)
+        return theta0, A_avg
+
+    def _neighbours(self, radius: int):
+        """Lattice neighbours of every neuron within `radius` along each axis: index [L, M], valid [L, M]."""
+        coords = self.lattice.coords.long()  # [L, 3]
+        r = torch.arange(-radius, radius + 1, device=self.device)
+        offsets = torch.stack(torch.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)  # [M, 3]
+        nb = coords.unsqueeze(1) + offsets  # [L, M, 3]
+        sides = torch.tensor(self.lattice.sides, device=self.device)
+        valid = ((nb >= 0) & (nb < sides)).all(-1)
+        nb = nb.clamp(min=torch.zeros_like(sides), max=sides - 1)
+        index = (nb[..., 0] * sides[1] + nb[..., 1]) * sides[2] + nb[..., 2]
+        return index, valid
+
+    def subcluster_counts(self) -> torch.Tensor:
+        """count [S, L]: N_gamma of every neuron."""
+        return self.state["count"]

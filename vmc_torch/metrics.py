@@ -1,0 +1,48 @@
+"""Error statistics over targets and seeds, in the units of results.json (mm, px, normalised)."""
+from __future__ import annotations
+
+from typing import Dict
+
+import torch
+
+
+def summarise(err: torch.Tensor) -> Dict:
+    """err [S, T] -> {mean, median, p99 (over all seeds and targets), std_over_seeds (of the
+    per-seed means), per_seed (means)}.  Plain floats for results.json."""
+    per_seed = err.mean(dim=1)
+    flat = err.reshape(-1).to(torch.float64)
+    return {
+        "mean": float(per_seed.mean()),
+        "median": float(flat.median()),
+        "p99": float(torch.quantile(flat, 0.99)) if flat.numel() <= 16_000_000 else float(flat.sort().values[int(0.99 * (flat.numel() - 1))]),
+        "std_over_seeds": float(per_seed.std(unbiased=False)) if per_seed.numel() > 1 else 0.0,
+        "per_seed": [float(v) for v in per_seed],
+    }
+
+
+def reach_errors(result, x_target: torch.Tensor, u_target_px: torch.Tensor, u_half: torch.Tensor) -> Dict[str, torch.Tensor]:
+    """Per step errors of a ReachResult: cartesian_mm [k+1, S, T], pixel [k+1, S, T] (4-D norm,
+    px), angle_norm [k+1, S, T] (||theta|| normalised), outside [k+1, S, T]."""
+    return {
+        "cartesian_mm": 1000 * (result.x - x_target).norm(dim=-1),
+        "pixel": ((result.v + 1) * u_half - u_target_px).norm(dim=-1),
+        "angle_norm": result.theta.norm(dim=-1),
+        "outside": result.outside,
+    }
+
+
+def criterion_report(errors: Dict[str, torch.Tensor], report_step: int) -> Dict:
+    """The results.json block of one task and criterion (DESIGN.md schema)."""
+    k = min(report_step, errors["cartesian_mm"].shape[0] - 1)
+    mm = errors["cartesian_mm"]
+    return {
+        "cartesian_mm": summarise(mm[k]),
+        "pixel": summarise(errors["pixel"][k]),
+        "angle_norm": summarise(errors["angle_norm"][k]),
+        # fraction of outputs (up to the reported step) that asked for angles outside the limits
+        "limit_violations": float(errors["outside"][: k + 1].any(dim=0).to(torch.float64).mean()),
+        "cartesian_mm_by_step": [float(v) for v in mm.mean(dim=(1, 2))],
+        "cartesian_mm_median_by_step": [float(v) for v in mm.reshape(mm.shape[0], -1).to(torch.float64).median(dim=1).values],
+        "pixel_by_step": [float(v) for v in errors["pixel"].mean(dim=(1, 2))],
+        "report_step": k,
+    }

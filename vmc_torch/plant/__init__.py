@@ -1,0 +1,172 @@
+"""The plant: what the arm does and what the two cameras see.
+
+theta [..., n] rad --Robot--> x [..., 3] m --StereoRig--> u [..., 4] px, with visibility, the
+workspace box, optional sensor noise, and sampling of reachable, visible training data.
+The plant knows no learner.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping, Sequence
+
+import torch
+
+from ..camera import StereoRig
+from ..errors import ConfigError, check_last_dim
+from ..normalise import Normaliser
+from ..paths import conf_dir, resolve_urdf
+from ..robot import Robot
+
+# Paper §5.1 / Table II: the Cartesian workspace box, metres.
+BOX_LO = (-0.3, 0.3, 0.0)
+BOX_HI = (0.3, 0.8, 0.5)
+
+
+@dataclass
+class SensorNoise:
+    """Image-measurement noise: Gaussian centroid noise (std, px) then rounding to whole pixels."""
+
+    std_px: float = 0.0
+    round_px: bool = False
+
+    def __post_init__(self):
+        if not (self.std_px >= 0.0 and self.std_px < float("inf")):
+            raise ConfigError(f"plant.noise_px must be a finite value >= 0 px, got {self.std_px}")
+
+    @property
+    def active(self) -> bool:
+        return self.std_px > 0 or self.round_px
+
+
+class Plant:
+    """Robot + stereo rig + workspace box.  All methods take any leading batch shape."""
+
+    def __init__(self, robot: Robot, rig: StereoRig, box_lo: Sequence[float] = BOX_LO,
+                 box_hi: Sequence[float] = BOX_HI, noise: SensorNoise | None = None):
+        if len(box_lo) != 3 or len(box_hi) != 3 or any(lo >= hi for lo, hi in zip(box_lo, box_hi)):
+            raise ConfigError(f"plant box must be 3 lower < 3 upper bounds in m, got lo={list(box_lo)} hi={list(box_hi)}")
+        self.robot = robot
+        self.rig = rig.to(device=robot.device, dtype=robot.dtype)
+        self.box_lo = torch.tensor(box_lo, dtype=robot.dtype, device=robot.device)  # [3] m
+        self.box_hi = torch.tensor(box_hi, dtype=robot.dtype, device=robot.device)  # [3] m
+        self.noise = noise or SensorNoise()
+        self.normaliser = Normaliser(robot.lower, robot.upper, self.rig.image_size.to(robot.lower))
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def default(cls, device="cpu", dtype=torch.float32) -> "Plant":
+        """The PowerCube URDF of Table I/II and the default rig of conf/camera/default.yaml."""
+        import yaml  # shipped with hydra's omegaconf
+
+        camera_cfg = yaml.safe_load((conf_dir() / "camera" / "default.yaml").read_text())
+        return cls.from_config({"urdf": "powercube.urdf", "end_link": "tool"}, camera_cfg, {},
+                               device=device, dtype=dtype)
+
+    @classmethod
+    def from_config(cls, robot_cfg: Mapping, camera_cfg: Mapping, plant_cfg: Mapping,
+                    device="cpu", dtype=torch.float32) -> "Plant":
+        """Plain mappings (entry points convert their Hydra config): robot {urdf, end_link,
+        learned_joints?}, camera {cameras: [...]}, plant {box_lo?, box_hi?, noise_px?, round_px?}."""
+        robot = Robot.from_urdf(resolve_urdf(robot_cfg["urdf"]), end_link=robot_cfg.get("end_link", "tool"),
+                                learned_joints=robot_cfg.get("learned_joints"),
+                                dtype=dtype, device=device)
+        rig = StereoRig.from_config(camera_cfg)
+        noise = SensorNoise(float(plant_cfg.get("noise_px", 0.0)), bool(plant_cfg.get("round_px", False)))
+        return cls(robot, rig, plant_cfg.get("box_lo", BOX_LO), plant_cfg.get("box_hi", BOX_HI), noise)
+
+    def to(self, device=None, dtype=None) -> "Plant":
+        robot = self.robot.to(device=device, dtype=dtype)
+        return Plant(robot, self.rig, self.box_lo.tolist(), self.box_hi.tolist(), self.noise)
+
+    # ------------------------------------------------------------------ the forward map, Eq. (3)
+    @property
+    def lower(self) -> torch.Tensor:
+        """[n] rad: lower limits of the learned joints."""
+        return self.robot.lower
+
+    @property
+    def upper(self) -> torch.Tensor:
+        return self.robot.upper
+
+    @property
+    def n_joints(self) -> int:
+        return self.robot.n_learned
+
+    @property
+    def device(self):
+        return self.robot.device
+
+    @property
+    def dtype(self):
+        return self.robot.dtype
+
+    def position(self, theta: torch.Tensor) -> torch.Tensor:
+        """[..., n] rad -> [..., 3] m (fused forward kinematics, Eq. (1) for the PowerCube)."""
+        return self.robot.position(theta)
+
+    def image(self, theta: torch.Tensor) -> torch.Tensor:
+        """[..., n] rad -> [..., 4] px, noise-free: u = f(theta), Eq. (3)."""
+        return self.rig.project(self.robot.position(theta))
+
+    def observe(self, theta: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """What the cameras report for the arm at theta: image(theta) plus sensor noise, [..., 4] px."""
+        u = self.image(theta)
+        return self.add_noise(u, generator)
+
+    def add_noise(self, u: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        if self.noise.std_px > 0:
+            u = u + self.noise.std_px * torch.randn(u.shape, generator=generator, device=u.device, dtype=u.dtype)
+        if self.noise.round_px:
+            u = torch.round(u)
+        return u
+
+    def in_box(self, x: torch.Tensor) -> torch.Tensor:
+        """[..., 3] m -> [...] bool: inside the workspace box."""
+        check_last_dim(x, 3, "x")
+        return ((x >= self.box_lo.to(x)) & (x <= self.box_hi.to(x))).all(dim=-1)
+
+    def valid(self, x: torch.Tensor) -> torch.Tensor:
+        """[..., 3] m -> [...] bool: inside the box and seen by both cameras."""
+        return self.in_box(x) & self.rig.visible(x)
+
+    # ------------------------------------------------------------------ data
+    def sample_joints(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """[n, n_joints] rad, uniform within the joint limits."""
+        r = torch.rand((n, self.n_joints), generator=generator, device=self.device, dtype=self.dtype)
+        return self.lower + (self.upper - self.lower) * r
+
+    def sample_workspace(self, n: int, generator: torch.Generator | None = None, chunk: int = 1 << 18):
+        """Draw joint angles uniformly within the limits and keep those whose end effector is in
+        the box and visible in both images (§5.1), until n are kept.
+
+        Returns theta [n, n_joints] rad, x [n, 3] m, u [n, 4] px (u observed: with sensor noise if
+        configured). Reproducible from `generator` (on the plant's device).
+        """
+        if int(n) != n or n < 1:
+            raise ConfigError(f"sample_workspace needs n >= 1 samples, got {n}")
+        kept_theta, kept_x, total = [], [], 0
+        while total < n:  # data generation, not a train step: one host sync per chunk is fine
+            theta = self.sample_joints(chunk, generator)
+            x = self.position(theta)
+            keep = self.valid(x)
+            kept_theta.append(theta[keep])
+            kept_x.append(x[keep])
+            total += kept_theta[-1].shape[0]
+            if total == 0 and len(kept_theta) >= 64:
+                raise ConfigError("sample_workspace: no joint draw lands in the box and both images; "
+                                  "check the camera rig and the plant box")
+        theta = torch.cat(kept_theta)[:n]
+        x = torch.cat(kept_x)[:n]
+        return theta, x, self.add_noise(self.rig.project(x), generator)
+
+    def workspace_fraction(self, n_draws: int = 200_000, generator: torch.Generator | None = None) -> float:
+        """Fraction of uniform joint draws that land in the box and in both images."""
+        theta = self.sample_joints(n_draws, generator)
+        return self.valid(self.position(theta)).to(torch.float64).mean().item()
+
+    def describe(self) -> str:
+        lo, hi = self.box_lo.tolist(), self.box_hi.tolist()
+        lines = [self.robot.describe(), self.rig.describe(),
+                 "workspace box (m): " + ", ".join(f"{a} in [{lo[i]:g}, {hi[i]:g}]" for i, a in enumerate("xyz")),
+                 f"sensor noise: {self.noise.std_px:g} px gaussian, rounding {'on' if self.noise.round_px else 'off'}"]
+        return "\n".join(lines)

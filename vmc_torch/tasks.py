@@ -1,0 +1,92 @@
+"""Test tasks (paper §5.3): isolated targets, the straight line Eq. (34), the ellipse Eq. (35),
+and a user's CSV of Cartesian targets.  A task knows the plant, not the learner's internals."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Dict, Iterable
+
+import torch
+
+from .criteria import Criterion
+from .errors import DataError
+from .metrics import reach_errors
+
+
+def isolated_targets(plant, n: int, generator: torch.Generator) -> Dict[str, torch.Tensor]:
+    """§5.3.1: n random reachable, visible targets (x [n, 3] m, u [n, 4] px), and for the lazy arm
+    the configuration the arm is in when each query arrives (theta_current [n, 6] rad): an
+    independent random reachable pose, as if left there by an earlier task."""
+    _, x, _ = plant.sample_workspace(n, generator)
+    theta_c, _, _ = plant.sample_workspace(n, generator)
+    return {"x": x, "u": plant.rig.project(x), "theta_current": theta_c}
+
+
+def line_points(n: int = 600) -> torch.Tensor:
+    """Eq. (34): y = 5/6 x + 11/20, z = 5/6 (x + 0.3), -0.3 <= x <= 0.3 m; [n, 3] m."""
+    x = torch.linspace(-0.3, 0.3, n, dtype=torch.float64)
+    return torch.stack([x, 5 / 6 * x + 11 / 20, 5 / 6 * (x + 0.3)], dim=-1)
+
+
+def ellipse_points(n: int = 628) -> torch.Tensor:
+    """Eq. (35): x = 0.2 sin t, y = 0.5 + 0.2 cos t, z = 5/6 (x + 0.3), t in [0, 2 pi); [n, 3] m."""
+    t = torch.arange(n, dtype=torch.float64) * (2 * math.pi / n)
+    x = 0.2 * torch.sin(t)
+    return torch.stack([x, 0.5 + 0.2 * torch.cos(t), 5 / 6 * (x + 0.3)], dim=-1)
+
+
+def csv_points(path: str | Path, plant) -> torch.Tensor:
+    """A CSV of Cartesian targets x,y,z in metres (one per row; a header row is allowed) -> [n, 3].
+    Non-numeric or non-finite cells and targets outside the workspace box are refused."""
+    p = Path(path)
+    if not p.is_file():
+        raise DataError(f"task.path: no such CSV file {str(p)!r}")
+    rows = []
+    for lineno, line in enumerate(p.read_text().splitlines(), start=1):
+        cells = [c.strip() for c in line.split(",")]
+        if not line.strip():
+            continue
+        if len(cells) != 3:
+            raise DataError(f"{p}:{lineno}: expected 3 columns x,y,z (m), got {len(cells)}")
+        try:
+            values = [float(c) for c in cells]
+        except ValueError:
+            if lineno == 1 and not rows:
+                continue  # header
+            raise DataError(f"{p}:{lineno}: non-numeric value in {line.strip()!r}; expected x,y,z in metres") from None
+        if not all(math.isfinite(v) for v in values):
+            raise DataError(f"{p}:{lineno}: non-finite value in {line.strip()!r}")
+        rows.append(values)
+    if not rows:
+        raise DataError(f"{p}: no targets (expected rows x,y,z in metres)")
+    x = torch.tensor(rows, dtype=torch.float64)
+    inside = plant.in_box(x.to(plant.box_lo))
+    if not bool(inside.all()):
+        i = int((~inside).nonzero()[0, 0])
+        lo, hi = plant.box_lo.tolist(), plant.box_hi.tolist()
+        raise DataError(f"{p}: target {i + 1} {rows[i]} is outside the workspace box lo={lo} hi={hi} m")
+    return x
+
+
+def run_isolated(learner, uplant, targets: Dict[str, torch.Tensor], criteria: Iterable[Criterion],
+                 fine_steps: int, chunk: int = 8192) -> Dict[str, Dict[str, torch.Tensor]]:
+    """Reach every target with every seed's network, per criterion, in chunks of targets.
+    -> {criterion: reach_errors dict of [k+1, S, T] tensors}."""
+    plant, norm = uplant.plant, uplant.norm
+    S = learner.n_seeds
+    u_half = norm.u_half.to(plant.dtype)
+    T = targets["x"].shape[0]
+    step = max(1, chunk // S)
+    out: Dict[str, Dict[str, torch.Tensor]] = {}
+    for crit in criteria:
+        parts = []
+        for a in range(0, T, step):
+            x = targets["x"][a:a + step]
+            u_px = targets["u"][a:a + step]
+            u = norm.u_to_unit(u_px).expand(S, -1, -1)
+            tc = norm.theta_to_unit(targets["theta_current"][a:a + step]).expand(S, -1, -1)
+            result = learner.reach(u, uplant, crit, tc, fine_steps)
+            parts.append(reach_errors(result, x, u_px, u_half))
+        key = crit if isinstance(crit, str) else getattr(crit, "__name__", "custom")
+        out[key] = {k: torch.cat([p[k] for p in parts], dim=2) for k in parts[0]}
+    return out

@@ -1,0 +1,76 @@
+"""TensorBoard for a run: one SummaryWriter per seed (tb/seed_<k>) so seeds overlay; figures are
+also saved under figures/."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Dict, List
+
+import torch
+
+
+class RunLogger:
+    def __init__(self, run_dir: Path, seeds: List[int], cfg, enabled: bool = True):
+        self.run_dir, self.seeds, self.cfg, self.enabled = Path(run_dir), seeds, cfg, enabled
+        self.writers = []
+        if enabled:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.writers = [SummaryWriter(str(self.run_dir / "tb" / f"seed_{s}")) for s in seeds]
+
+    def train_scalars(self, t: int, means: Dict[str, torch.Tensor], learner) -> None:
+        """Per-seed running errors, schedule values and sub-cluster counts at step t."""
+        if not self.enabled:
+            return
+        values = {f"train/{k}": v.tolist() for k, v in means.items()}
+        if hasattr(learner, "subcluster_counts"):
+            c = learner.subcluster_counts().to(torch.float64)
+            values["sc/subclusters_mean"] = c.mean(dim=1).tolist()
+            values["sc/subclusters_max"] = c.max(dim=1).values.tolist()
+        sched = {f"som/{k}": float(v) for k, v in learner.schedules.values(torch.tensor(float(t))).items()}
+        for i, w in enumerate(self.writers):
+            for tag, vals in values.items():
+                w.add_scalar(tag, vals[i], t)
+            for tag, v in sched.items():
+                w.add_scalar(tag, v, t)
+
+    def final(self, learner, report: Dict, errors: Dict, plant, results: Dict) -> None:
+        from . import figures
+
+        figs = {}
+        state = {k: v.detach().cpu() for k, v in learner.state_dict().items()}
+        if self.cfg.log.figures:
+            figs["lattice/input_space"] = figures.lattice_input_space(state["w"][0])
+            if "count" in state:
+                live = torch.arange(state["theta"].shape[2]) < state["count"][0].unsqueeze(-1)
+                figs["lattice/joint_space"] = figures.lattice_joint_space(state["theta"][0][live])
+                figs["sc/subcluster_histogram"] = figures.subcluster_histogram(state["count"][0])
+            else:
+                figs["lattice/joint_space"] = figures.lattice_joint_space(state["theta"][0])
+            figs["eval/isolated/error_by_step"] = figures.error_by_step(report)
+            out = self.run_dir / "figures"
+            out.mkdir(exist_ok=True)
+            for tag, fig in figs.items():
+                fig.savefig(out / (tag.replace("/", "_") + ".png"), dpi=110)
+        if not self.enabled:
+            return
+        hparams = {"model": self.cfg.model.name, "n_train": self.cfg.data.n_train,
+                   "lattice": "x".join(map(str, self.cfg.model.lattice)), "limiter": bool(self.cfg.model.limiter)}
+        if self.cfg.model.name != "ksom":
+            hparams["K"] = float(self.cfg.model.K)
+        for i, w in enumerate(self.writers):
+            metrics = {}
+            for c, r in report.items():
+                metrics[f"hparam/isolated_{c}_mm"] = r["cartesian_mm"]["per_seed"][i]
+                for k, v in enumerate(errors[c]["cartesian_mm"].mean(dim=2)[:, i].tolist()):
+                    w.add_scalar(f"eval/isolated/{c}/cartesian_mm_by_step", v, k)
+            if "count" in state:
+                w.add_histogram("sc/subclusters", state["count"][i].to(torch.float64), self.cfg.data.n_train)
+            if i == 0:
+                for tag, fig in figs.items():
+                    w.add_figure(tag, fig, self.cfg.data.n_train, close=False)
+            w.add_hparams({**hparams, "seed": self.seeds[i]}, metrics, run_name=".")
+            w.close()
+        import matplotlib.pyplot as plt
+
+        for fig in figs.values():
+            plt.close(fig)

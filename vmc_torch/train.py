@@ -1,0 +1,142 @@
+"""`python -m vmc_torch.train [model=sc_paper|ksom] [n_seeds=20] [seed=0] [data.n_train=...] ...`
+
+Trains S = n_seeds networks in one pass (seed k uses seed + k), writes into the Hydra run
+directory checkpoint.safetensors, results.json, tb/seed_<k>/ (TensorBoard) and figures/, then
+evaluates on isolated targets (§5.3.1) for every criterion and 0..eval.fine_steps fine steps.
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Dict, List
+
+import torch
+from omegaconf import OmegaConf
+
+from . import checkpoint
+from .cli import entry_point, resolve_device, resolve_dtype
+from .config import validate_train_app
+from .lattice import Lattice, Schedules
+from .learners import UnitPlant, get_learner
+from .metrics import criterion_report
+from .plant import Plant
+from .tasks import isolated_targets, run_isolated
+
+
+def build_plant(cfg, device, dtype) -> Plant:
+    return Plant.from_config(OmegaConf.to_container(cfg.robot), OmegaConf.to_container(cfg.camera),
+                             OmegaConf.to_container(cfg.plant), device=device, dtype=dtype)
+
+
+def build_learner(model_cfg, n_seeds: int, n_train: int, n_joints: int, device, dtype):
+    """The learner a `model` config names, from plain values."""
+    m = model_cfg
+    cls = get_learner(m.name)
+    schedules = Schedules({k: list(m[k]) for k in ("eta_w", "eta_t", "eta_a", "sigma")}, n_train, m.schedule)
+    lattice = Lattice(list(m.lattice), device=device, dtype=dtype)
+    kwargs = dict(n_joints=n_joints, a_init_scale=m.a_init_scale, device=device, dtype=dtype)
+    if m.name != "ksom":
+        kwargs.update(K=m.K, sigma_sub=m.sigma_sub, capacity=m.capacity, a_init=m.a_init)
+    return cls(lattice, n_seeds, schedules, **kwargs)
+
+
+def seed_generators(seeds: List[int], device, stream: int) -> List[torch.Generator]:
+    """One generator per network: stream 0 = initial conditions, 1 = training data, 2 = noise."""
+    return [torch.Generator(device=device).manual_seed(3 * s + stream) for s in seeds]
+
+
+def make_training_data(plant: Plant, seeds: List[int], n_train: int, device):
+    """Each seed's own data stream (§4.2 step 2): theta [S, N, 6] rad, x [S, N, 3] m, u [S, N, 4] px."""
+    parts = [plant.sample_workspace(n_train, generator=g) for g in seed_generators(seeds, device, 1)]
+    return tuple(torch.stack([p[i] for p in parts]) for i in range(3))
+
+
+def evaluate_isolated(learner, plant: Plant, cfg, device) -> Dict:
+    g = torch.Generator(device=device).manual_seed(cfg.eval.seed)
+    targets = isolated_targets(plant, cfg.eval.n_test, g)
+    uplant = UnitPlant(plant, limiter=cfg.model.limiter)
+    errors = run_isolated(learner, uplant, targets, list(cfg.eval.criteria), cfg.eval.fine_steps, cfg.eval.chunk)
+    return {c: criterion_report(e, cfg.eval.report_step) for c, e in errors.items()}, errors
+
+
+def print_table(report: Dict, run_dir: Path) -> None:
+    crits = list(report)
+    steps = len(report[crits[0]]["cartesian_mm_by_step"])
+    head = "criterion | " + " | ".join(["coarse"] + [f"fine {k}" for k in range(1, steps)])
+    print("\nisolated targets, mean Cartesian error (mm) per step:")
+    print(head)
+    for c in crits:
+        print(f"{c:9} | " + " | ".join(f"{v:8.2f}" for v in report[c]["cartesian_mm_by_step"]))
+    print(f"\nrun directory: {run_dir}")
+    print(f"TensorBoard:   tensorboard --logdir {run_dir / 'tb'}")
+
+
+@entry_point("train")
+def main(cfg) -> None:
+    from hydra.core.hydra_config import HydraConfig
+
+    validate_train_app(cfg)
+    device, dtype = resolve_device(cfg.device), resolve_dtype(cfg.dtype)
+    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    plant = build_plant(cfg, device, dtype)
+    seeds = [cfg.seed + k for k in range(cfg.n_seeds)]
+
+    t0 = time.perf_counter()
+    theta, x, u = make_training_data(plant, seeds, cfg.data.n_train, device)
+    data_seconds = time.perf_counter() - t0
+
+    learner = build_learner(cfg.model, cfg.n_seeds, cfg.data.n_train, plant.n_joints, device, dtype)
+    learner.init_state(seed_generators(seeds, device, 0))
+    norm = plant.normaliser
+    uplant = UnitPlant(plant, limiter=cfg.model.limiter,
+                       generator=torch.Generator(device=device).manual_seed(3 * cfg.seed + 2))
+
+    from .tb import RunLogger
+
+    logger = RunLogger(run_dir, seeds, cfg, enabled=cfg.log.tensorboard)
+    progress = None
+    if cfg.log.progress:
+        from tqdm import tqdm
+
+        progress = tqdm(total=cfg.data.n_train, desc=f"train {cfg.model.name} x{cfg.n_seeds}", unit="step",
+                        mininterval=1.0)
+    t0 = time.perf_counter()
+    learner.fit(norm.u_to_unit(u), norm.theta_to_unit(theta), uplant, x_train=x,
+                on_log=lambda t, means: logger.train_scalars(t, means, learner), log_every=cfg.log.every,
+                progress=progress)
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    train_seconds = time.perf_counter() - t0
+    if progress is not None:
+        progress.close()
+
+    meta = {"model": cfg.model.name, "lattice": list(cfg.model.lattice), "n_seeds": cfg.n_seeds,
+            "seeds": seeds, "step": cfg.data.n_train, "plant": checkpoint.plant_fingerprint(plant),
+            "config": OmegaConf.to_container(cfg, resolve=True)}
+    checkpoint.save(run_dir / "checkpoint.safetensors", learner.state_dict(), meta)
+
+    t0 = time.perf_counter()
+    report, errors = evaluate_isolated(learner, plant, cfg, device)
+    eval_seconds = time.perf_counter() - t0
+
+    results = {"model": cfg.model.name, "n_seeds": cfg.n_seeds, "seeds": seeds, "n_train": cfg.data.n_train,
+               "n_test": cfg.eval.n_test, "device": str(device), "dtype": cfg.dtype,
+               "train_seconds": train_seconds, "data_seconds": data_seconds, "eval_seconds": eval_seconds,
+               "mm_per_px": plant.rig.mm_per_px((plant.box_lo + plant.box_hi) / 2)}
+    if hasattr(learner, "subcluster_counts"):
+        counts = learner.subcluster_counts().to(torch.float64)
+        live = counts[counts > 0]
+        results["subclusters"] = {"min": int(live.min()), "median": float(live.median()),
+                                  "max": int(live.max()), "mean": float(live.mean()),
+                                  "dead_neurons": float((counts == 0).to(torch.float64).mean())}
+    if cfg.model.name == "ksom":
+        results["criteria_note"] = "the standard SOM keeps one answer per target: every criterion gives the same"
+    results["tasks"] = {"isolated": report}
+    (run_dir / "results.json").write_text(json.dumps(results, indent=2))
+    logger.final(learner, report, errors, plant, results)
+    print_table(report, run_dir)
+
+
+if __name__ == "__main__":
+    main()
