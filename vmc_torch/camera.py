@@ -32,6 +32,7 @@ __all__ = ["TsaiCamera", "StereoRig", "rotation_matrix", "euler_from_rotation", 
 # Newton steps used to invert Tsai's distortion; from s=1 the error after n steps is ~ a^(2^n),
 # a = kappa1 r_u^2 (a ~ 0.05 at the corner of the default rig: 8 steps are far past float64).
 NEWTON_STEPS = 8
+FAST_NEWTON_STEPS = 4  # FrozenRig, from s = 1 / (1 + a)
 
 PARAM_NAMES = ("rx", "ry", "rz", "tx", "ty", "tz", "f", "kappa1", "cx", "cy", "sx")
 EXPLICIT_KEYS = ("name",) + PARAM_NAMES + ("dx", "dy", "width", "height")
@@ -427,6 +428,11 @@ class StereoRig(nn.Module):
         J = self.image_jacobian(x).detach()
         return 1000.0 * math.sqrt(3.0 / float((J * J).sum()))
 
+    def frozen(self, dtype: torch.dtype | None = None, device=None) -> "FrozenRig":
+        """This rig's projection with its parameters frozen into stacked tensors (see FrozenRig)."""
+        p = self.cameras[0].rx
+        return FrozenRig(self, dtype or p.dtype, device or p.device)
+
     def describe(self) -> str:
         """A few human-readable lines: each camera's eye (m), f, kappa1, image size; baseline."""
         lines = []
@@ -440,3 +446,57 @@ class StereoRig(nn.Module):
                              f"{c.width}x{c.height} px")
         lines.append(f"baseline {float(torch.linalg.norm(eyes[0] - eyes[1])):.3f} m")
         return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# the rig with its parameters frozen: the plant's fast path
+# ---------------------------------------------------------------------------------------------
+class FrozenRig:
+    """The same projection as `StereoRig.project`, with both cameras' parameters frozen into
+    stacked tensors so one call costs a few dozen small ops (the training loop calls it twice per
+    step). Still differentiable in the points x; not in the camera parameters (use StereoRig for
+    calibration). Rebuild with `rig.frozen()` after changing the rig's parameters."""
+
+    def __init__(self, rig: "StereoRig", dtype: torch.dtype, device):
+        with torch.no_grad():
+            cams = list(rig.cameras)
+            like = torch.empty(0, dtype=dtype, device=device)
+            R = torch.stack([c.rotation(like) for c in cams])  # [2, 3, 3]
+            self.M = R.transpose(1, 2).permute(1, 0, 2).reshape(3, 6)  # x @ M = (R1 x, R2 x)
+            self.T = torch.cat([c.translation(like) for c in cams])  # [6] m
+            self.f = torch.stack([c._p("f", like) for c in cams]).view(2, 1)  # [2, 1] mm
+            self.kappa1 = torch.stack([c._p("kappa1", like) for c in cams])  # [2] 1/mm^2
+            # Eq. (2) as u = xy_d * scale + centre, per image coordinate (x1, y1, x2, y2)
+            self.scale = torch.stack([c._p("sx", like) / c.dx.to(like) if k == 0 else 1 / c.dy.to(like)
+                                      for c in cams for k in (0, 1)])  # [4] px/mm
+            self.centre = torch.stack([c._p(k, like) for c in cams for k in ("cx", "cy")])  # [4] px
+            self.size = rig.image_size.to(like)  # [4] px
+
+    def camera_points(self, x: torch.Tensor) -> torch.Tensor:
+        """[..., 3] world m -> [..., 2, 3] in each camera's frame."""
+        check_last_dim(x, 3, "x")
+        M, T = (self.M, self.T) if x.dtype == self.M.dtype else (self.M.to(x), self.T.to(x))
+        return (x @ M + T).unflatten(-1, (2, 3))
+
+    def project(self, x: torch.Tensor) -> torch.Tensor:
+        """World points [..., 3] (m) -> u = (x1, y1, x2, y2) [..., 4] (px)."""
+        return self._pixels(self.camera_points(x))
+
+    def _pixels(self, x_c: torch.Tensor) -> torch.Tensor:
+        f, kappa1, scale, centre = ((self.f, self.kappa1, self.scale, self.centre) if x_c.dtype == self.f.dtype
+                                    else (t.to(x_c) for t in (self.f, self.kappa1, self.scale, self.centre)))
+        xy_u = f * x_c[..., :2] / x_c[..., 2:3]  # pinhole, [..., 2, 2] mm
+        a = kappa1 * xy_u.square().sum(-1)  # [..., 2]
+        # invert Tsai's distortion as TsaiCamera.distort, from the closer start s = 1 / (1 + a):
+        # its error is O(a^2), so FAST_NEWTON_STEPS reach the same root to rounding
+        s = 1 / (1 + a)
+        for _ in range(FAST_NEWTON_STEPS):
+            s2 = s * s
+            s = s - (s * (1 + a * s2) - 1) / (1 + 3 * a * s2)
+        return (xy_u * s.unsqueeze(-1)).flatten(-2) * scale + centre
+
+    def visible(self, x: torch.Tensor) -> torch.Tensor:
+        """[..., 3] (m) -> [...] bool: in front of and inside the image of both cameras."""
+        x_c = self.camera_points(x)
+        u = self._pixels(x_c)
+        return (x_c[..., 2] > 0).all(-1) & ((u >= 0) & (u <= self.size.to(u))).all(-1)

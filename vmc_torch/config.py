@@ -106,10 +106,38 @@ class TrainApp:
     dtype: str = "float32"
 
 
+@dataclass
+class TaskConf:
+    name: str = "isolated"  # isolated | line | ellipse | csv
+    path: Optional[str] = None  # task=csv: a CSV of x,y,z targets (m)
+    n_points: Optional[int] = None  # line / ellipse: points along the path (600 / 628 in §5.3)
+
+
+@dataclass
+class EvaluateApp:
+    """`python -m vmc_torch.evaluate checkpoint=PATH task=...`."""
+
+    checkpoint: str = MISSING
+    task: TaskConf = field(default_factory=TaskConf)
+    criterion: Optional[str] = None  # la | ma | mc; default: every criterion the run was evaluated with
+    fine_steps: int = 5
+    report_step: int = 1
+    online: bool = False  # keep learning while solving (§5.3.2)
+    neighbourhood: bool = True  # trajectories: Eqs. (32)-(33) over similar sub-clusters (§4.5)
+    sigma: float = 1.0  # h_gamma spread of Eq. (33), lattice units
+    limiter: Optional[bool] = None  # default: as trained
+    n_test: int = 20_000
+    seed: int = 12345
+    chunk: int = 8192
+    device: str = "cpu"
+    dtype: str = "float32"
+
+
 def register() -> None:
     cs = ConfigStore.instance()
     cs.store(name="plant_schema", node=PlantApp)
     cs.store(name="train_schema", node=TrainApp)
+    cs.store(name="evaluate_schema", node=EvaluateApp)
 
 
 def check_positive(name: str, value, minimum=1) -> None:
@@ -142,11 +170,35 @@ def validate_train_app(cfg) -> None:
         pair = list(getattr(m, name))
         if len(pair) != 2 or not all(v > 0 for v in pair):
             raise ConfigError(f"model.{name} must be [init, final] with both > 0, got {pair}")
+    for c in cfg.eval.criteria:
+        check_criterion(c)
+
+
+TASKS = ("isolated", "line", "ellipse", "csv")
+
+
+def check_criterion(name) -> None:
     from .criteria import CRITERIA
 
-    for c in cfg.eval.criteria:
-        if c not in CRITERIA:
-            raise ConfigError(f"criterion {c!r} not supported. Available: {', '.join(CRITERIA)}")
+    if name not in CRITERIA:
+        raise ConfigError(f"criterion {name!r} not supported. Available: {', '.join(CRITERIA)}")
+
+
+def validate_evaluate_app(cfg) -> None:
+    if cfg.task.name not in TASKS:
+        raise ConfigError(f"task {cfg.task.name!r} not supported. Available: {', '.join(TASKS)}")
+    if cfg.task.name == "csv" and not cfg.task.path:
+        raise ConfigError("task=csv needs task.path=FILE.csv (columns x,y,z in metres)")
+    if cfg.criterion is not None:
+        check_criterion(cfg.criterion)
+    check_positive("fine_steps", cfg.fine_steps, minimum=0)
+    check_positive("report_step", cfg.report_step, minimum=0)
+    check_positive("n_test", cfg.n_test)
+    check_positive("chunk", cfg.chunk)
+    if cfg.task.n_points is not None:
+        check_positive("task.n_points", cfg.task.n_points, minimum=2)
+    if not cfg.sigma > 0:
+        raise ConfigError(f"sigma must be > 0, got {cfg.sigma}")
 
 
 register()

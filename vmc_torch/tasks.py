@@ -19,7 +19,7 @@ def isolated_targets(plant, n: int, generator: torch.Generator) -> Dict[str, tor
     independent random reachable pose, as if left there by an earlier task."""
     _, x, _ = plant.sample_workspace(n, generator)
     theta_c, _, _ = plant.sample_workspace(n, generator)
-    return {"x": x, "u": plant.rig.project(x), "theta_current": theta_c}
+    return {"x": x, "u": plant.project(x), "theta_current": theta_c}
 
 
 def line_points(n: int = 600) -> torch.Tensor:

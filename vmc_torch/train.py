@@ -60,16 +60,17 @@ def evaluate_isolated(learner, plant: Plant, cfg, device) -> Dict:
     return {c: criterion_report(e, cfg.eval.report_step) for c, e in errors.items()}, errors
 
 
-def print_table(report: Dict, run_dir: Path) -> None:
+def print_table(report: Dict, run_dir: Path, task: str = "isolated", tensorboard: bool = True) -> None:
     crits = list(report)
     steps = len(report[crits[0]]["cartesian_mm_by_step"])
     head = "criterion | " + " | ".join(["coarse"] + [f"fine {k}" for k in range(1, steps)])
-    print("\nisolated targets, mean Cartesian error (mm) per step:")
+    print(f"\n{task}: mean Cartesian error (mm) per step, over targets and seeds:")
     print(head)
     for c in crits:
         print(f"{c:9} | " + " | ".join(f"{v:8.2f}" for v in report[c]["cartesian_mm_by_step"]))
     print(f"\nrun directory: {run_dir}")
-    print(f"TensorBoard:   tensorboard --logdir {run_dir / 'tb'}")
+    if tensorboard:
+        print(f"TensorBoard:   tensorboard --logdir {run_dir / 'tb'}")
 
 
 @entry_point("train")
@@ -135,7 +136,7 @@ def main(cfg) -> None:
     results["tasks"] = {"isolated": report}
     (run_dir / "results.json").write_text(json.dumps(results, indent=2))
     logger.final(learner, report, errors, plant, results)
-    print_table(report, run_dir)
+    print_table(report, run_dir, tensorboard=cfg.log.tensorboard)
 
 
 if __name__ == "__main__":

@@ -36,7 +36,7 @@ class UnitPlant:
         """Move the arm to theta_unit [..., 6] (already commanded) and look: -> (u_unit [..., 4], x [..., 3] m)."""
         theta = self.norm.theta_from_unit(theta_unit)
         x = self.plant.position(theta)
-        u = self.plant.add_noise(self.plant.rig.project(x), self.generator)
+        u = self.plant.add_noise(self.plant.project(x), self.generator)
         return self.norm.u_to_unit(u), x
 
 
@@ -115,6 +115,7 @@ class Learner:
         """How many steps can run before the next host-side check (bank capacity).  Default: all."""
         return remaining
 
+    @torch.no_grad()
     def fit(self, u_train: torch.Tensor, theta_train: torch.Tensor, plant: UnitPlant,
             x_train: Optional[torch.Tensor] = None,
             on_log: Optional[Callable[[int, Dict[str, torch.Tensor]], None]] = None, log_every: int = 1000,
@@ -160,16 +161,19 @@ class Learner:
         """u [S, T, 4] unit -> (theta0 [S, T, 6] coarse output, A [S, T, 6, 4] for the fine moves)."""
         raise NotImplementedError
 
+    @torch.no_grad()
     def reach(self, u: torch.Tensor, plant: UnitPlant, criterion: Criterion = "la",
-              theta_current: Optional[torch.Tensor] = None, fine_steps: int = 1) -> ReachResult:
+              theta_current: Optional[torch.Tensor] = None, fine_steps: int = 1,
+              query: Optional[Callable] = None) -> ReachResult:
         """The coarse move Eq. (27) then fine moves Eq. (28) (KSOM: Eqs. 7-8), through the plant.
 
         u [S, T, 4] unit targets; theta_current [S, T, 6] unit (lazy arm).  Commands pass the
         plant's limiter; `outside` records where the network asked for more than the limits.
+        `query(u, criterion, theta_current) -> (theta0, A)` replaces `self.query` (e.g. Eqs. 32-33).
         """
         if fine_steps < 0:
             raise ConfigError(f"fine_steps must be >= 0, got {fine_steps}")
-        theta0, A = self.query(u, criterion, theta_current)
+        theta0, A = (query or self.query)(u, criterion, theta_current)
         thetas, vs, xs, outs = [], [], [], []
         theta, outside = plant.command(theta0)
         for k in range(fine_steps + 1):

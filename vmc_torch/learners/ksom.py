@@ -81,6 +81,14 @@ class KSOM(Learner):
         self.state["A"] = self.state["A"] + lr["eta_a"] * d_A
         return {"v1": v1, "x1": x1}
 
+    @torch.no_grad()
+    def adapt(self, u: torch.Tensor, result, plant: UnitPlant, criterion=None, theta_current=None) -> None:
+        """Online learning while solving: the standard SOM learns from its own moves, so one more
+        training step (Eqs. 7-15) on each target u [S, T, 4] at the final schedule values."""
+        t = torch.tensor(self.schedules.t_max, device=self.device, dtype=self.dtype)
+        for k in range(u.shape[1]):
+            self.train_step(t, u[:, k], None, plant)
+
     def query(self, u: torch.Tensor, criterion: Criterion = "la", theta_current: Optional[torch.Tensor] = None):
         """Eqs. (6)-(7): one answer per target (the criterion does not apply: no redundancy kept)."""
         mu = self.winner(u)  # [S, T]

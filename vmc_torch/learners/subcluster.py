@@ -223,6 +223,25 @@ class SubclusterSOM(Learner):
         index = (nb[..., 0] * sides[1] + nb[..., 1]) * sides[2] + nb[..., 2]
         return index, valid
 
+    @torch.no_grad()
+    def adapt(self, u: torch.Tensor, result, plant: UnitPlant, criterion: Criterion = "la",
+              theta_current=None) -> None:
+        """Online learning while solving (§5.3.2): Eq. (26) on the chosen sub-cluster of the winner
+        from the first fine move of `result` (u [S, T, 4], T = 1 in trajectory tracking)."""
+        if result.theta.shape[0] < 2:
+            return
+        c, mu = self.candidates(u, theta_current)
+        beta = choose(c, criterion)  # [S, T]
+        dtheta = result.theta[1] - result.theta[0]
+        dv = result.v[1] - result.v[0]
+        dv2 = dv.square().sum(-1)
+        idx = self.seeds.view(-1, 1)
+        A = self.state["A"][idx, mu, beta]  # [S, T, 6, 4]
+        eta_a = self.schedules.pairs["eta_a"][1]  # the final rate of Eq. (16)
+        gain = torch.where(dv2 > EPS_DV2, eta_a / dv2.clamp_min(EPS_DV2), torch.zeros_like(dv2))
+        self.state["A"][idx, mu, beta] = A + gain[..., None, None] * (dtheta - _mv(A, dv)).unsqueeze(-1) * dv.unsqueeze(-2)
+        self._cond = None
+
     def subcluster_counts(self) -> torch.Tensor:
         """count [S, L]: N_gamma of every neuron."""
         return self.state["count"]

@@ -50,7 +50,16 @@ class Plant:
         self.box_lo = torch.tensor(box_lo, dtype=robot.dtype, device=robot.device)  # [3] m
         self.box_hi = torch.tensor(box_hi, dtype=robot.dtype, device=robot.device)  # [3] m
         self.noise = noise or SensorNoise()
+        self.refresh()
         self.normaliser = Normaliser(robot.lower, robot.upper, self.rig.image_size.to(robot.lower))
+
+    def refresh(self) -> None:
+        """Rebuild the fast projection after the rig's parameters changed (calibration)."""
+        self.view = self.rig.frozen(dtype=self.robot.dtype, device=self.robot.device)
+
+    def project(self, x: torch.Tensor) -> torch.Tensor:
+        """[..., 3] m -> [..., 4] px through the rig (fast path; differentiable in x)."""
+        return self.view.project(x)
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -106,7 +115,7 @@ class Plant:
 
     def image(self, theta: torch.Tensor) -> torch.Tensor:
         """[..., n] rad -> [..., 4] px, noise-free: u = f(theta), Eq. (3)."""
-        return self.rig.project(self.robot.position(theta))
+        return self.view.project(self.robot.position(theta))
 
     def observe(self, theta: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """What the cameras report for the arm at theta: image(theta) plus sensor noise, [..., 4] px."""
@@ -127,7 +136,7 @@ class Plant:
 
     def valid(self, x: torch.Tensor) -> torch.Tensor:
         """[..., 3] m -> [...] bool: inside the box and seen by both cameras."""
-        return self.in_box(x) & self.rig.visible(x)
+        return self.in_box(x) & self.view.visible(x)
 
     # ------------------------------------------------------------------ data
     def sample_joints(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
@@ -157,7 +166,7 @@ class Plant:
                                   "check the camera rig and the plant box")
         theta = torch.cat(kept_theta)[:n]
         x = torch.cat(kept_x)[:n]
-        return theta, x, self.add_noise(self.rig.project(x), generator)
+        return theta, x, self.add_noise(self.view.project(x), generator)
 
     def workspace_fraction(self, n_draws: int = 200_000, generator: torch.Generator | None = None) -> float:
         """Fraction of uniform joint draws that land in the box and in both images."""

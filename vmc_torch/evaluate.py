@@ -1,0 +1,124 @@
+"""`python -m vmc_torch.evaluate checkpoint=PATH task=isolated|line|ellipse|csv [criterion=la|ma|mc]
+[fine_steps=INT] [online=true|false] [neighbourhood=true|false] [task.path=FILE.csv]`
+
+Loads a checkpoint (the plant and learner are rebuilt from the config stored in it), runs the
+task, writes results.json (DESIGN.md schema) and, for trajectories, trajectory_<task>_<crit>.csv.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import time
+from pathlib import Path
+
+import torch
+from omegaconf import OmegaConf
+
+from . import checkpoint
+from .cli import entry_point, resolve_device, resolve_dtype
+from .config import validate_evaluate_app
+from .errors import CheckpointError
+from .learners import UnitPlant
+from .metrics import criterion_report, reach_errors
+from .tasks import csv_points, ellipse_points, isolated_targets, line_points, run_isolated
+from .train import build_learner, build_plant, print_table
+
+TRAJECTORIES = {"line": lambda cfg, plant: line_points(cfg.task.n_points or 600),
+                "ellipse": lambda cfg, plant: ellipse_points(cfg.task.n_points or 628),
+                "csv": lambda cfg, plant: csv_points(cfg.task.path, plant)}
+
+
+def load_learner(path: str, device, dtype):
+    tensors, meta = checkpoint.load(path)
+    try:
+        train_cfg = OmegaConf.create(meta["config"])
+        plant = build_plant(train_cfg, device, dtype)
+        learner = build_learner(train_cfg.model, meta["n_seeds"], train_cfg.data.n_train, plant.n_joints, device, dtype)
+    except (KeyError, TypeError, ValueError) as err:
+        if isinstance(err, CheckpointError) or type(err).__module__.startswith("vmc_torch"):
+            raise
+        raise CheckpointError(f"checkpoint {path!r} has a config this version cannot read ({err})") from None
+    checkpoint.check_compatible(meta, fingerprint=checkpoint.plant_fingerprint(plant), path=path)
+    learner.load_state_dict(tensors)
+    return learner, plant, train_cfg, meta
+
+
+def track(learner, uplant, points, criterion, fine_steps: int, online: bool, neighbourhood: bool, sigma: float):
+    """Follow the points [P, 3] m in order (§5.3.2-5.3.3): each query starts where the arm was left
+    (lazy arm) — the first from the zero configuration — with optional online learning.
+    -> (reach_errors dict of [k+1, S, P], final theta [S, P, 6] rad)."""
+    plant, norm = uplant.plant, uplant.norm
+    S = learner.n_seeds
+    x = points.to(device=plant.device, dtype=plant.dtype)
+    u_px = plant.project(x)
+    u_all = norm.u_to_unit(u_px)
+    theta_c = norm.theta_to_unit(torch.zeros(S, 1, plant.n_joints, device=plant.device, dtype=plant.dtype))
+    parts, finals = [], []
+    for p in range(x.shape[0]):  # a trajectory is sequential: each point starts from the last
+        u = u_all[p].expand(S, 1, -1)
+        if neighbourhood and hasattr(learner, "query_neighbourhood"):
+            query = lambda uu, crit, tc: learner.query_neighbourhood(uu, crit, tc, sigma=sigma)
+        else:
+            query = None
+        result = learner.reach(u, uplant, criterion, theta_c, fine_steps, query=query)
+        if online:
+            learner.adapt(u, result, uplant, criterion, theta_c)
+        parts.append(reach_errors(result, x[p:p + 1], u_px[p:p + 1], norm.u_half))
+        theta_c = result.theta[-1]
+        finals.append(theta_c)
+    errors = {k: torch.cat([e[k] for e in parts], dim=2) for k in parts[0]}
+    return errors, norm.theta_from_unit(torch.cat(finals, dim=1))
+
+
+def write_trajectory(path: Path, points, errors, theta, plant, seeds) -> None:
+    reached = plant.position(theta)  # [S, P, 3]
+    with path.open("w", newline="") as fh:
+        out = csv.writer(fh)
+        out.writerow(["seed", "point", "target_x", "target_y", "target_z", "reached_x", "reached_y", "reached_z"]
+                     + [f"theta{j + 1}" for j in range(theta.shape[-1])])
+        for s, seed in enumerate(seeds):
+            for p in range(points.shape[0]):
+                out.writerow([seed, p] + [f"{v:.6f}" for v in points[p].tolist()]
+                             + [f"{v:.6f}" for v in reached[s, p].tolist()] + [f"{v:.6f}" for v in theta[s, p].tolist()])
+
+
+@entry_point("evaluate")
+def main(cfg) -> None:
+    from hydra.core.hydra_config import HydraConfig
+
+    validate_evaluate_app(cfg)
+    device, dtype = resolve_device(cfg.device), resolve_dtype(cfg.dtype)
+    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    learner, plant, train_cfg, meta = load_learner(cfg.checkpoint, device, dtype)
+    limiter = train_cfg.model.limiter if cfg.limiter is None else cfg.limiter
+    uplant = UnitPlant(plant, limiter=limiter, generator=torch.Generator(device=device).manual_seed(cfg.seed))
+    criteria = [cfg.criterion] if cfg.criterion else list(train_cfg.eval.criteria)
+    name = cfg.task.name
+    t0 = time.perf_counter()
+    report = {}
+    if name == "isolated":
+        g = torch.Generator(device=device).manual_seed(cfg.seed)
+        targets = isolated_targets(plant, cfg.n_test, g)
+        errors = run_isolated(learner, uplant, targets, criteria, cfg.fine_steps, cfg.chunk)
+        report = {c: criterion_report(e, cfg.report_step) for c, e in errors.items()}
+    else:
+        points = TRAJECTORIES[name](cfg, plant)
+        for c in criteria:
+            if cfg.online:  # each criterion starts from the trained network
+                learner, *_ = load_learner(cfg.checkpoint, device, dtype)
+            errors, theta = track(learner, uplant, points, c, cfg.fine_steps, cfg.online, cfg.neighbourhood,
+                                  cfg.sigma)
+            report[c] = criterion_report(errors, cfg.report_step)
+            # joint continuity along the path: the largest jump between consecutive points (rad)
+            report[c]["max_joint_jump_rad"] = float((theta[:, 1:] - theta[:, :-1]).abs().max()) if theta.shape[1] > 1 else 0.0
+            write_trajectory(run_dir / f"trajectory_{name}_{c}.csv", points, errors, theta, plant, meta["seeds"])
+    results = {"model": meta["model"], "n_seeds": meta["n_seeds"], "seeds": meta["seeds"],
+               "n_train": meta["step"], "device": str(device), "checkpoint": str(cfg.checkpoint),
+               "online": bool(cfg.online), "neighbourhood": bool(cfg.neighbourhood),
+               "eval_seconds": time.perf_counter() - t0, "tasks": {name: report}}
+    (run_dir / "results.json").write_text(json.dumps(results, indent=2))
+    print_table(report, run_dir, name, tensorboard=False)
+
+
+if __name__ == "__main__":
+    main()
