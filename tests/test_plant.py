@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import re
 from pathlib import Path
 
 import pytest
@@ -34,6 +35,16 @@ def gen(seed: int = 0) -> torch.Generator:
     return torch.Generator().manual_seed(seed)
 
 
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """One torch thread for this module: on a shared 2-core machine, OpenMP threads that
+    oversubscribe a busy CPU make every elementwise op many times slower."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="module")
 def p64():
     return Plant.default(dtype=F64)
@@ -42,10 +53,6 @@ def p64():
 @pytest.fixture(scope="module")
 def p32():
     return Plant.default(dtype=F32)
-
-
-def plant_of(dtype):
-    return Plant.default(dtype=dtype)
 
 
 def box_corners(plant):
@@ -474,7 +481,7 @@ def test_tiny_arm_wrong_last_dim(tiny):
         tiny.image(torch.zeros(4, 6, dtype=F64))
 
 
-def test_tiny_arm_from_config(tmp_path):
+def test_tiny_arm_from_config():
     plant = Plant.from_config({"urdf": str(TINY), "end_link": "tip"}, tiny_rig_cfg(),
                               {"box_lo": list(TINY_LO), "box_hi": list(TINY_HI)}, dtype=F64)
     assert plant.n_joints == 3
@@ -554,11 +561,10 @@ def test_wrong_theta_shape_is_value_error(p64, bad):
 
 
 def re_shape(shape):
-    import re
     return re.escape(str(shape))
 
 
-def test_plant_box_errors_are_vmc_errors():
+def test_plant_errors_are_vmc_errors():
     # the entry point wrapper catches VmcError: every plant error must be one
     from vmc_torch.errors import VmcError
     for exc in (RobotError, CameraError, ConfigError):

@@ -23,7 +23,10 @@ class UnitPlant:
         self.plant = plant
         self.norm = plant.normaliser
         self.limiter = limiter
-        self.generator = generator  # sensor noise stream, if the plant has noise
+        # sensor-noise stream, if the plant has noise: one stream for the whole batch of seeds
+        # (a per-seed stream would need a loop over seeds inside the step), so with noise on,
+        # S batched networks see different noise draws than S separate runs would
+        self.generator = generator
 
     def command(self, theta_unit: torch.Tensor):
         """-> (the command actually sent [..., 6], whether it left the limits [...] bool)."""
@@ -56,7 +59,7 @@ class ReachResult:
 
 
 class Learner:
-    """Base of KSOM and SubclusterSOM.  Subclasses define `init_state`, `train_step`, `query`."""
+    """Base of KSOM and SubclusterSOM.  Subclasses define `init_state`, `step`, `query`."""
 
     name = "base"
 
@@ -119,10 +122,12 @@ class Learner:
     def fit(self, u_train: torch.Tensor, theta_train: torch.Tensor, plant: UnitPlant,
             x_train: Optional[torch.Tensor] = None,
             on_log: Optional[Callable[[int, Dict[str, torch.Tensor]], None]] = None, log_every: int = 1000,
-            progress=None, t_offset: int = 0) -> None:
+            progress=None, t_offset: int = 0, streams: Optional[Dict[str, torch.Tensor]] = None) -> None:
         """Train on the data streams u_train [S, N, 4], theta_train [S, N, 6] (unit), one sample per
         seed per step.  on_log(t, means) gets per-seed running means [S] every log_every steps:
-        err_px (the step's fine move vs its target) and, given x_train [S, N, 3] m, err_mm."""
+        err_px (the step's fine move vs its target) and, given x_train [S, N, 3] m, err_mm.
+        streams: the learner's random streams [S, N, ...] (see draw_streams)."""
+        streams = streams or {}
         check_last_dim(u_train, 4, "u_train")
         check_last_dim(theta_train, self.n_joints, "theta_train")
         S, N = u_train.shape[:2]
@@ -135,8 +140,8 @@ class Learner:
             if t == next_check:
                 next_check = t + max(1, self.steps_until_check(N - t))
             u_t = u_train[:, t]
-            stats = self.train_step(torch.tensor(float(t + t_offset), device=self.device, dtype=self.dtype),
-                                    u_t, theta_train[:, t], plant)
+            stats = self.step(torch.tensor(float(t + t_offset), device=self.device, dtype=self.dtype),
+                             u_t, theta_train[:, t], plant, **{k: v[:, t] for k, v in streams.items()})
             if on_log is not None:
                 logged = {"err_px": ((stats.pop("v1") - u_t) * u_half).norm(dim=-1)}
                 x1 = stats.pop("x1")
@@ -153,7 +158,19 @@ class Learner:
                 on_log(t + t_offset, {k: v / n for k, v in running.items()})
                 running = {}
 
-    def train_step(self, t, u_t, theta_t, plant: UnitPlant) -> Dict[str, torch.Tensor]:
+    @torch.no_grad()
+    def train_step(self, t, u_t, theta_t, plant: UnitPlant, **streams) -> Dict[str, torch.Tensor]:
+        """One training step on its own: the host-side checks `fit` makes once per chunk, then `step`."""
+        self.steps_until_check(1)
+        return self.step(torch.as_tensor(t, device=self.device, dtype=self.dtype), u_t, theta_t, plant, **streams)
+
+    def draw_streams(self, n: int, generator: torch.Generator) -> Dict[str, torch.Tensor]:
+        """Per-seed random streams a learner's steps consume ([n, ...] each), drawn with the seed's
+        data generator before training so batched seeds equal separate runs.  Default: none."""
+        return {}
+
+    def step(self, t, u_t, theta_t, plant: UnitPlant, **streams) -> Dict[str, torch.Tensor]:
+        """The tensor program of one step (no host sync; shapes fixed between capacity checks)."""
         raise NotImplementedError
 
     # ------------------------------------------------------------------ solving

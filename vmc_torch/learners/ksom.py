@@ -51,7 +51,7 @@ class KSOM(Learner):
         A_bar = (torch.bmm(h, A.reshape(S, L, n * 4)) / s).reshape(*h.shape[:2], n, 4)  # [S, T, 6, 4]
         return b, A_bar
 
-    def train_step(self, t, u_t, theta_t, plant: UnitPlant) -> Dict[str, torch.Tensor]:
+    def step(self, t, u_t, theta_t, plant: UnitPlant, **streams) -> Dict[str, torch.Tensor]:
         """One sample per seed: u_t [S, 4] (theta_t is not used: the SOM learns from its own moves)."""
         lr = self.schedules.values(t)
         mu = self.winner(u_t.unsqueeze(1))[:, 0]  # Eq. (6), [S]
@@ -87,7 +87,7 @@ class KSOM(Learner):
         training step (Eqs. 7-15) on each target u [S, T, 4] at the final schedule values."""
         t = torch.tensor(self.schedules.t_max, device=self.device, dtype=self.dtype)
         for k in range(u.shape[1]):
-            self.train_step(t, u[:, k], None, plant)
+            self.step(t, u[:, k], None, plant)
 
     def query(self, u: torch.Tensor, criterion: Criterion = "la", theta_current: Optional[torch.Tensor] = None):
         """Eqs. (6)-(7): one answer per target (the criterion does not apply: no redundancy kept)."""

@@ -89,7 +89,7 @@ class SubclusterSOM(Learner):
         extra = capacity - self.capacity
         if extra <= 0:
             return
-        for key in ("theta", "A"):
+        for key in self.BANK:
             bank = self.state[key]
             pad = torch.zeros(*bank.shape[:2], extra, *bank.shape[3:], device=bank.device, dtype=bank.dtype)
             self.state[key] = torch.cat([bank, pad], dim=2)
@@ -97,7 +97,10 @@ class SubclusterSOM(Learner):
         self._cond = None
 
     # ------------------------------------------------------------------ training, §4.2 steps 3-7
-    def train_step(self, t, u_t, theta_t, plant: UnitPlant) -> Dict[str, torch.Tensor]:
+    # per-sub-cluster tensors [S, L, C, ...]: gathered for the winner, updated, written back
+    BANK = ("theta", "A")
+
+    def step(self, t, u_t, theta_t, plant: UnitPlant, **streams) -> Dict[str, torch.Tensor]:
         """One sample (u_t [S, 4], theta_t [S, 6], unit) per seed."""
         lr = self.schedules.values(t)
         S, C = self.n_seeds, self.capacity
@@ -106,48 +109,70 @@ class SubclusterSOM(Learner):
         mu = self.winner(u_t.unsqueeze(1))[:, 0]  # [S]
         self.update_weights(u_t, self.lattice.neighbourhood(mu, lr["sigma"]), lr["eta_w"])
         # step 4: clustering in the output space
-        th = self.gather_neuron("theta", mu)  # [S, C, 6]
-        A = self.gather_neuron("A", mu)  # [S, C, 6, 4]
+        bank = {k: self.gather_neuron(k, mu) for k in self.BANK}  # theta [S, C, 6], A [S, C, 6, 4], ...
         N = self.gather_neuron("count", mu)  # [S]
         live = slot < N.unsqueeze(-1)  # [S, C]
+        th = bank["theta"]
         d = (th - theta_t.unsqueeze(1)).norm(dim=-1).masked_fill(~live, float("inf"))
         d_min, beta = d.min(dim=-1)  # Eq. (21)
         create = d_min >= self.K  # Case I (N = 0: d_min = inf) and Case II(c); d_min = K creates
         # Case II(b), Eq. (22): h_beta_j = exp(-(beta - j)^2 / (2 sigma_t^2)) over live slots
         h_sub = torch.exp(-(beta.unsqueeze(-1) - slot).to(self.dtype).square() / (2 * self.sigma_sub ** 2))
         h_sub = h_sub * (live & ~create.unsqueeze(-1))
-        th = th + lr["eta_t"] * h_sub.unsqueeze(-1) * (theta_t.unsqueeze(1) - th)
+        bank["theta"] = th + lr["eta_t"] * h_sub.unsqueeze(-1) * (theta_t.unsqueeze(1) - th)
         # Case I / II(c): theta_t becomes centre N_mu + 1
         new = (slot == N.unsqueeze(-1)) & create.unsqueeze(-1)  # [S, C]
-        A0 = self.gather_neuron("A0", mu)  # [S, 6, 4]
-        if self.a_init == "nearest":
-            A_near = A[self.seeds, beta]  # [S, 6, 4]
-            A0 = torch.where((N > 0).view(-1, 1, 1), A_near, A0)
-        th = torch.where(new.unsqueeze(-1), theta_t.unsqueeze(1), th)
-        A = torch.where(new.view(S, C, 1, 1), A0.unsqueeze(1), A)
+        self.new_subclusters(bank, new, mu, beta, N, u_t, theta_t)
         N = N + create.long()
         live = slot < N.unsqueeze(-1)
-        # step 5: coarse movements of every sub-cluster, Eq. (23), w_mu after Eq. (13)
-        w_mu = self.gather_neuron("w", mu)  # [S, 4]
-        theta0, _ = plant.command(th + _mv(A, (u_t - w_mu).unsqueeze(1)))  # [S, C, 6]
+        self.after_clustering(bank, h_sub, live, plant)
+        # step 5: coarse movements of every sub-cluster, Eq. (23)
+        A = bank["A"]
+        theta0, _ = plant.command(bank["theta"] + _mv(A, (u_t.unsqueeze(1) - self.coarse_anchor(bank, mu))))
         v0, _ = plant.observe(theta0)
         # step 6: fine movements, Eq. (24)
-        theta1, _ = plant.command(theta0 + _mv(A, u_t.unsqueeze(1) - v0))
+        theta1, _ = plant.command(theta0 + _mv(A, u_t.unsqueeze(1) - v0) + self.fine_excitation(streams))
         v1, x1 = plant.observe(theta1)
-        # step 7: Jacobian update, Eqs. (25)-(26), guarded where ||dv||^2 is tiny
-        dv = v1 - v0
-        dtheta = theta1 - theta0
-        dv2 = dv.square().sum(-1)  # [S, C]
-        gain = torch.where(live & (dv2 > EPS_DV2), lr["eta_a"] / dv2.clamp_min(EPS_DV2), torch.zeros_like(dv2))
-        A = A + gain.view(S, C, 1, 1) * (dtheta - _mv(A, dv)).unsqueeze(-1) * dv.unsqueeze(-2)
+        # step 7: the Jacobians
+        self.learn_jacobians(bank, live, theta0, v0, theta1, v1, lr)
         # write the winner's bank back (one neuron per seed)
-        self.state["theta"][self.seeds, mu] = th
-        self.state["A"][self.seeds, mu] = A
+        for k in self.BANK:
+            self.state[k][self.seeds, mu] = bank[k]
         self.state["count"][self.seeds, mu] = N
         self._cond = None
         # the sub-cluster this sample fell into: beta, or the new one
         j = torch.where(create, N - 1, beta)
         return {"v1": v1[self.seeds, j], "x1": x1[self.seeds, j]}
+
+    def new_subclusters(self, bank, new, mu, beta, N, u_t, theta_t) -> None:
+        """Fill the slots `new` [S, C] (Case I / II(c)): theta = theta_t, A as `a_init` says."""
+        S, C = new.shape
+        A0 = self.gather_neuron("A0", mu)  # [S, 6, 4]
+        if self.a_init == "nearest":
+            A0 = torch.where((N > 0).view(-1, 1, 1), bank["A"][self.seeds, beta], A0)
+        bank["theta"] = torch.where(new.unsqueeze(-1), theta_t.unsqueeze(1), bank["theta"])
+        bank["A"] = torch.where(new.view(S, C, 1, 1), A0.unsqueeze(1), bank["A"])
+
+    def after_clustering(self, bank, h_sub, live, plant: UnitPlant) -> None:
+        """Hook after step 4 (sc re-observes the centres Eq. (22) moved); §4.2: nothing."""
+
+    def coarse_anchor(self, bank, mu) -> torch.Tensor:
+        """Where Eq. (23) linearises: the winner's weight w_mu [S, 1, 4] (after Eq. (13))."""
+        return self.gather_neuron("w", mu).unsqueeze(1)
+
+    def fine_excitation(self, streams) -> torch.Tensor | float:
+        """Added to the training fine move of Eq. (24); §4.2: nothing."""
+        return 0.0
+
+    def learn_jacobians(self, bank, live, theta0, v0, theta1, v1, lr) -> None:
+        """Eqs. (25)-(26) from the fine move, guarded where ||dv||^2 is tiny."""
+        S, C = live.shape
+        A = bank["A"]
+        dv = v1 - v0
+        dtheta = theta1 - theta0
+        dv2 = dv.square().sum(-1)  # [S, C]
+        gain = torch.where(live & (dv2 > EPS_DV2), lr["eta_a"] / dv2.clamp_min(EPS_DV2), torch.zeros_like(dv2))
+        bank["A"] = A + gain.view(S, C, 1, 1) * (dtheta - _mv(A, dv)).unsqueeze(-1) * dv.unsqueeze(-2)
 
     # ------------------------------------------------------------------ solving, §4.3-4.5
     def cond(self) -> torch.Tensor:
