@@ -170,9 +170,6 @@ def test_project_is_the_frozen_rig(p64):
     assert torch.equal(p64.project(x), p64.view.project(x))
 
 
-@pytest.mark.xfail(strict=True, reason="Plant.from_config builds the StereoRig without dtype "
-                   "(float32 default), so a float64 plant's camera parameters are float32-rounded "
-                   "(~3.7e-5 px off the float64 rig of the same config)")
 def test_float64_plant_keeps_float64_camera_parameters():
     plant = Plant.default(dtype=F64)
     rig = StereoRig.default(dtype=F64)
@@ -181,8 +178,6 @@ def test_float64_plant_keeps_float64_camera_parameters():
     assert (plant.image(theta) - rig.project(x)).abs().max().item() < 1e-9
 
 
-@pytest.mark.xfail(strict=True, reason="Plant.to calls nn.Module.to on the shared rig (in place): "
-                   "the source plant's rig changes dtype/device under its frozen view")
 def test_plant_to_leaves_the_source_plant_alone():
     plant = Plant.default(dtype=F64)
     other = plant.to(dtype=F32)
@@ -255,8 +250,6 @@ def test_sample_workspace_bad_n(p64, n):
         p64.sample_workspace(n, generator=gen())
 
 
-@pytest.mark.xfail(strict=True, reason="Plant.workspace_fraction(0) returns a silent NaN "
-                   "(mean of no draws) instead of a ConfigError")
 def test_workspace_fraction_zero_draws_refused(p64):
     with pytest.raises(ConfigError):
         p64.workspace_fraction(0)
@@ -300,9 +293,6 @@ def test_normaliser_limits_near_unit(p32, p64, dtype):
     torch.testing.assert_close(n.theta_from_unit(torch.ones(6, dtype=dtype)), plant.upper, rtol=0, atol=tol * 4)
 
 
-@pytest.mark.xfail(strict=True, reason="Normaliser.theta_to_unit computes (theta - mid) / half, not "
-                   "the documented 2 (theta - lower) / (upper - lower) - 1: joint 4's lower limit "
-                   "maps to -1.0000000000000002 (f64) / -0.99999994 (f32), not exactly -1")
 @pytest.mark.parametrize("dtype", [F32, F64])
 def test_normaliser_limits_exactly_unit(p32, p64, dtype):
     plant = p32 if dtype == F32 else p64
@@ -542,8 +532,6 @@ def test_bad_box_is_config_error(lo, hi):
         Plant.from_config(ROBOT_CFG, camera_cfg(), {"box_lo": lo, "box_hi": hi})
 
 
-@pytest.mark.xfail(strict=True, reason="Plant.__init__ checks `lo >= hi`, which is False for NaN: "
-                   "a NaN box bound is accepted and every sample is then rejected")
 def test_nan_box_is_config_error():
     with pytest.raises(ConfigError, match="box"):
         Plant.from_config(ROBOT_CFG, camera_cfg(), {"box_lo": [float("nan"), 0.3, 0.0]})

@@ -18,8 +18,9 @@ class Normaliser:
     """
 
     def __init__(self, lower: torch.Tensor, upper: torch.Tensor, image_size: torch.Tensor):
-        self.theta_mid = (upper + lower) / 2
-        self.theta_half = (upper - lower) / 2  # [n] rad per unit
+        self.theta_lower = lower
+        self.theta_range = upper - lower  # [n] rad; written as in the docstring so limits map to exactly +-1
+        self.theta_half = self.theta_range / 2  # [n] rad per unit
         self.u_half = torch.as_tensor(image_size, dtype=lower.dtype, device=lower.device) / 2  # [4] px per unit
 
     def to(self, device=None, dtype=None) -> "Normaliser":
@@ -31,11 +32,11 @@ class Normaliser:
     def theta_to_unit(self, theta: torch.Tensor) -> torch.Tensor:
         """[..., n] rad -> [..., n] in [-1, 1] within the limits."""
         check_last_dim(theta, self.theta_half.shape[0], "theta")
-        return (theta - self.theta_mid.to(theta)) / self.theta_half.to(theta)
+        return 2 * (theta - self.theta_lower.to(theta)) / self.theta_range.to(theta) - 1
 
     def theta_from_unit(self, theta_unit: torch.Tensor) -> torch.Tensor:
         check_last_dim(theta_unit, self.theta_half.shape[0], "theta_unit")
-        return theta_unit * self.theta_half.to(theta_unit) + self.theta_mid.to(theta_unit)
+        return self.theta_lower.to(theta_unit) + (theta_unit + 1) / 2 * self.theta_range.to(theta_unit)
 
     def u_to_unit(self, u: torch.Tensor) -> torch.Tensor:
         """[..., 4] px -> [..., 4] in [-1, 1] inside the images."""

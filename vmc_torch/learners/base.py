@@ -49,19 +49,22 @@ class ReachResult:
 
     theta [k+1, ..., 6] commanded joint vectors (unit); v [k+1, ..., 4] seen positions (unit);
     x [k+1, ..., 3] m reached positions; outside [k+1, ...] bool: the network's output left the
-    limits (the limiter acted, or would have).
+    limits (the limiter acted, or would have); moves [...]: robot moves made.
     """
 
     theta: torch.Tensor
     v: torch.Tensor
     x: torch.Tensor
     outside: torch.Tensor
+    moves: Optional[torch.Tensor] = None  # [...] robot moves made (coarse, fine and backtracks)
 
 
 class Learner:
     """Base of KSOM and SubclusterSOM.  Subclasses define `init_state`, `step`, `query`."""
 
     name = "base"
+    limit_aware = False  # scale fine steps to stay inside the limits (sc)
+    backtracks = 0  # halvings of a fine step that made the image error worse (sc)
 
     def __init__(self, lattice: Lattice, n_seeds: int, schedules: Schedules, n_joints: int = 6,
                  device="cpu", dtype=torch.float32):
@@ -193,15 +196,42 @@ class Learner:
         theta0, A = (query or self.query)(u, criterion, theta_current)
         thetas, vs, xs, outs = [], [], [], []
         theta, outside = plant.command(theta0)
+        v, x = plant.observe(theta)
+        moves = torch.ones(theta.shape[:-1], device=theta.device, dtype=theta.dtype)
         for k in range(fine_steps + 1):
             if k > 0:
-                theta, outside = plant.command(theta + (A @ (u - v).unsqueeze(-1)).squeeze(-1))
-            v, x = plant.observe(theta)
+                step = (A @ (u - v).unsqueeze(-1)).squeeze(-1)  # Eq. (28)
+                if self.limit_aware:
+                    step = step * step_into_limits(theta, step).unsqueeze(-1)
+                new, outside = plant.command(theta + step)
+                v_new, x_new = plant.observe(new)
+                # backtracking: a fine step that made the image error worse is halved (fixed count,
+                # masked: a real arm moves only where `worse`)
+                err = (u - v).norm(dim=-1)
+                for _ in range(self.backtracks):
+                    worse = (u - v_new).norm(dim=-1) > err
+                    moves = moves + worse
+                    step = torch.where(worse.unsqueeze(-1), step / 2, step)
+                    half, half_out = plant.command(theta + step)
+                    v_half, x_half = plant.observe(half)
+                    pick = worse.unsqueeze(-1)
+                    new, v_new, x_new = torch.where(pick, half, new), torch.where(pick, v_half, v_new), torch.where(pick, x_half, x_new)
+                    outside = torch.where(worse, half_out, outside)
+                theta, v, x = new, v_new, x_new
+                moves = moves + 1
             thetas.append(theta)
             vs.append(v)
             xs.append(x)
             outs.append(outside)
-        return ReachResult(torch.stack(thetas), torch.stack(vs), torch.stack(xs), torch.stack(outs))
+        return ReachResult(torch.stack(thetas), torch.stack(vs), torch.stack(xs), torch.stack(outs), moves)
+
+
+def step_into_limits(theta: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
+    """The largest alpha in [0, 1] with theta + alpha step inside [-1, 1] (theta inside): [...].
+    Scaling the whole step keeps its direction, unlike a per-joint clamp."""
+    room = torch.where(step > 0, 1 - theta, -1 - theta)  # signed distance to the limit along each joint
+    ratio = torch.where(step.abs() > 1e-12, room / step, torch.ones_like(step))
+    return ratio.clamp(0.0, 1.0).amin(dim=-1)
 
 
 def uniform(shape, generator: torch.Generator, low: float, high: float, device, dtype) -> torch.Tensor:

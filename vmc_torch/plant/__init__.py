@@ -6,6 +6,7 @@ The plant knows no learner.
 """
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 from typing import Mapping, Sequence
 
@@ -43,10 +44,10 @@ class Plant:
 
     def __init__(self, robot: Robot, rig: StereoRig, box_lo: Sequence[float] = BOX_LO,
                  box_hi: Sequence[float] = BOX_HI, noise: SensorNoise | None = None):
-        if len(box_lo) != 3 or len(box_hi) != 3 or any(lo >= hi for lo, hi in zip(box_lo, box_hi)):
+        if len(box_lo) != 3 or len(box_hi) != 3 or not all(lo < hi for lo, hi in zip(box_lo, box_hi)):
             raise ConfigError(f"plant box must be 3 lower < 3 upper bounds in m, got lo={list(box_lo)} hi={list(box_hi)}")
         self.robot = robot
-        self.rig = rig.to(device=robot.device, dtype=robot.dtype)
+        self.rig = copy.deepcopy(rig).to(device=robot.device, dtype=robot.dtype)  # nn.Module.to is in place
         self.box_lo = torch.tensor(box_lo, dtype=robot.dtype, device=robot.device)  # [3] m
         self.box_hi = torch.tensor(box_hi, dtype=robot.dtype, device=robot.device)  # [3] m
         self.noise = noise or SensorNoise()
@@ -79,7 +80,7 @@ class Plant:
         robot = Robot.from_urdf(resolve_urdf(robot_cfg["urdf"]), end_link=robot_cfg.get("end_link", "tool"),
                                 learned_joints=robot_cfg.get("learned_joints"),
                                 dtype=dtype, device=device)
-        rig = StereoRig.from_config(camera_cfg)
+        rig = StereoRig.from_config(camera_cfg, dtype=dtype, device=device)
         noise = SensorNoise(float(plant_cfg.get("noise_px", 0.0)), bool(plant_cfg.get("round_px", False)))
         return cls(robot, rig, plant_cfg.get("box_lo", BOX_LO), plant_cfg.get("box_hi", BOX_HI), noise)
 
@@ -170,6 +171,8 @@ class Plant:
 
     def workspace_fraction(self, n_draws: int = 200_000, generator: torch.Generator | None = None) -> float:
         """Fraction of uniform joint draws that land in the box and in both images."""
+        if int(n_draws) != n_draws or n_draws < 1:
+            raise ConfigError(f"workspace_fraction needs n_draws >= 1, got {n_draws}")
         theta = self.sample_joints(n_draws, generator)
         return self.valid(self.position(theta)).to(torch.float64).mean().item()
 
