@@ -245,7 +245,13 @@ def refine(camera: TsaiCamera, xw: Any, uv: Any, iters: int = 50, *, ftol: float
     ftol * cost, or when no damped step lowers it. Returns a new float64 camera (the input is
     untouched); with return_info=True, (camera, info) with iterations, cost_initial,
     cost_final (0.5 sum r^2, px^2), stop reason."""
-    xw, uv = check_points(xw, uv, min_points=1)
+    xw, uv = _tensor(xw, "xw", 3), _tensor(uv, "uv", 2)
+    if xw.shape[0] != uv.shape[0]:
+        raise DataError(f"xw and uv must hold the same number of points, got {xw.shape[0]} "
+                        f"and {uv.shape[0]}")
+    if 2 * xw.shape[0] < len(PARAM_NAMES):
+        raise DataError(f"refining the {len(PARAM_NAMES)} camera parameters needs at least "
+                        f"{(len(PARAM_NAMES) + 1) // 2} points, got {xw.shape[0]}")
     cam = _camera64(camera)
     names = PARAM_NAMES
     target = uv.reshape(-1)

@@ -64,6 +64,15 @@ class ModelConf:
     sigma_sub: float = 0.1  # sigma_t of Eq. (22)
     capacity: int = 48  # initial bank size C (grown when needed)
     a_init: str = "nearest"  # a new sub-cluster's A: nearest | random
+    # vmc_torch's own learner (sc): each departure from §4.2 behind its own flag
+    anchor: bool = True  # Eq. (23) around the sub-cluster's own image anchor v^j
+    jacobian: str = "rls"  # rls | eq26
+    forget: float = 0.95  # RLS forgetting factor
+    ridge: float = 1e-4  # RLS ridge (normalised px^2)
+    explore: float = 0.02  # std of the joint perturbation on training fine moves (normalised)
+    min_moves: int = 50  # test time: sub-clusters whose A has seen fewer moves do not compete
+    backtracks: int = 3  # test time: halvings of a fine step that made the image error worse
+    limit_aware: bool = True  # keep every output inside the joint limits by scaling steps
 
 
 @dataclass
@@ -202,3 +211,62 @@ def validate_evaluate_app(cfg) -> None:
 
 
 register()
+
+
+# ---------------------------------------------------------------------------------------------
+# python -m vmc_torch.calibrate (conf/calibrate.yaml)
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class CalibrateApp:
+    """`python -m vmc_torch.calibrate points=FILE.csv [check=FILE.csv]`: Tsai calibration of one
+    camera; or `make_data=true`: write synthetic points files from the configured plant."""
+
+    robot: RobotConf = field(default_factory=RobotConf)  # make_data only
+    camera: CameraConf = field(default_factory=CameraConf)  # make_data only: the true rig
+    points: Optional[str] = None  # CSV xw,yw,zw,xf,yf (m, px)
+    check: Optional[str] = None  # held-out CSV, same columns
+    name: Optional[str] = None  # camera name; default: the points file's stem
+    width: int = 320  # px
+    height: int = 240  # px
+    dx: float = 0.01  # mm per sensor element
+    dy: float = 0.01
+    cx: Optional[float] = None  # px; image centre for the linear stage (default width / 2)
+    cy: Optional[float] = None
+    iters: int = 50  # Levenberg-Marquardt iterations
+    make_data: bool = False
+    n_points: int = 100  # make_data: training points per camera
+    n_check: int = 100  # make_data: held-out points per camera (0: none)
+    noise_px: float = 0.3  # make_data: Gaussian centroid noise, px
+    round_px: bool = True  # make_data: round to whole pixels
+    seed: int = 0
+    out: Optional[str] = None  # make_data: output folder (default: the run directory)
+
+
+def validate_calibrate_app(cfg) -> None:
+    """Range checks for CalibrateApp; one line naming the value."""
+    import math
+
+    if not cfg.make_data and not cfg.points:
+        raise ConfigError("calibrate needs points=FILE.csv (columns xw,yw,zw,xf,yf), or "
+                          "make_data=true to write synthetic points files")
+    check_positive("width", cfg.width)
+    check_positive("height", cfg.height)
+    for k in ("dx", "dy"):
+        v = getattr(cfg, k)
+        if not (math.isfinite(v) and v > 0):
+            raise ConfigError(f"{k} must be a finite number > 0 mm, got {v}")
+    for k in ("cx", "cy"):
+        v = getattr(cfg, k)
+        if v is not None and not math.isfinite(v):
+            raise ConfigError(f"{k} must be a finite number of px, got {v}")
+    check_positive("iters", cfg.iters, minimum=0)
+    if cfg.make_data:
+        check_positive("n_points", cfg.n_points)
+        check_positive("n_check", cfg.n_check, minimum=0)
+        if not (math.isfinite(cfg.noise_px) and cfg.noise_px >= 0):
+            raise ConfigError(f"noise_px must be a finite number >= 0 px, got {cfg.noise_px}")
+    if cfg.seed < 0:
+        raise ConfigError(f"seed must be >= 0, got {cfg.seed}")
+
+
+ConfigStore.instance().store(name="calibrate_schema", node=CalibrateApp)

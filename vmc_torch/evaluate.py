@@ -66,7 +66,7 @@ def track(learner, uplant, points, criterion, fine_steps: int, online: bool, nei
         parts.append(reach_errors(result, x[p:p + 1], u_px[p:p + 1], norm.u_half))
         theta_c = result.theta[-1]
         finals.append(theta_c)
-    errors = {k: torch.cat([e[k] for e in parts], dim=2) for k in parts[0]}
+    errors = {k: torch.cat([e[k] for e in parts], dim=-1) for k in parts[0]}
     return errors, norm.theta_from_unit(torch.cat(finals, dim=1))
 
 

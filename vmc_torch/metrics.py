@@ -28,6 +28,7 @@ def reach_errors(result, x_target: torch.Tensor, u_target_px: torch.Tensor, u_ha
         "pixel": ((result.v + 1) * u_half - u_target_px).norm(dim=-1),
         "angle_norm": result.theta.norm(dim=-1),
         "outside": result.outside,
+        "moves": result.moves if result.moves is not None else torch.zeros_like(result.outside[0], dtype=result.x.dtype),
     }
 
 
@@ -45,4 +46,6 @@ def criterion_report(errors: Dict[str, torch.Tensor], report_step: int) -> Dict:
         "cartesian_mm_median_by_step": [float(v) for v in mm.reshape(mm.shape[0], -1).to(torch.float64).median(dim=1).values],
         "pixel_by_step": [float(v) for v in errors["pixel"].mean(dim=(1, 2))],
         "report_step": k,
+        # robot moves per query for the whole reach (coarse + every fine step, with backtracks)
+        "robot_moves_per_query": float(errors["moves"].to(torch.float64).mean()),
     }

@@ -88,5 +88,5 @@ def run_isolated(learner, uplant, targets: Dict[str, torch.Tensor], criteria: It
             result = learner.reach(u, uplant, crit, tc, fine_steps)
             parts.append(reach_errors(result, x, u_px, u_half))
         key = crit if isinstance(crit, str) else getattr(crit, "__name__", "custom")
-        out[key] = {k: torch.cat([p[k] for p in parts], dim=2) for k in parts[0]}
+        out[key] = {k: torch.cat([p[k] for p in parts], dim=-1) for k in parts[0]}
     return out

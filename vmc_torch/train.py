@@ -38,12 +38,16 @@ def build_learner(model_cfg, n_seeds: int, n_train: int, n_joints: int, device, 
     kwargs = dict(n_joints=n_joints, a_init_scale=m.a_init_scale, device=device, dtype=dtype)
     if m.name != "ksom":
         kwargs.update(K=m.K, sigma_sub=m.sigma_sub, capacity=m.capacity, a_init=m.a_init)
+    if m.name == "sc":
+        kwargs.update(anchor=m.anchor, jacobian=m.jacobian, forget=m.forget, ridge=m.ridge, explore=m.explore,
+                      min_moves=m.min_moves, backtracks=m.backtracks, limit_aware=m.limit_aware)
     return cls(lattice, n_seeds, schedules, **kwargs)
 
 
 def seed_generators(seeds: List[int], device, stream: int) -> List[torch.Generator]:
-    """One generator per network: stream 0 = initial conditions, 1 = training data, 2 = noise."""
-    return [torch.Generator(device=device).manual_seed(3 * s + stream) for s in seeds]
+    """One generator per network: stream 0 = initial conditions, 1 = training data, 2 = the
+    learner's own random streams (exploration), 3 = sensor noise (one for the batch)."""
+    return [torch.Generator(device=device).manual_seed(4 * s + stream) for s in seeds]
 
 
 def make_training_data(plant: Plant, seeds: List[int], n_train: int, device):
@@ -91,7 +95,7 @@ def main(cfg) -> None:
     learner.init_state(seed_generators(seeds, device, 0))
     norm = plant.normaliser
     uplant = UnitPlant(plant, limiter=cfg.model.limiter,
-                       generator=torch.Generator(device=device).manual_seed(3 * cfg.seed + 2))
+                       generator=seed_generators([cfg.seed], device, 3)[0])
 
     from .tb import RunLogger
 
@@ -103,7 +107,9 @@ def main(cfg) -> None:
         progress = tqdm(total=cfg.data.n_train, desc=f"train {cfg.model.name} x{cfg.n_seeds}", unit="step",
                         mininterval=1.0)
     t0 = time.perf_counter()
-    learner.fit(norm.u_to_unit(u), norm.theta_to_unit(theta), uplant, x_train=x,
+    per_seed = [learner.draw_streams(cfg.data.n_train, g) for g in seed_generators(seeds, device, 2)]
+    streams = {k: torch.stack([p[k] for p in per_seed]) for k in (per_seed[0] if per_seed else {})}
+    learner.fit(norm.u_to_unit(u), norm.theta_to_unit(theta), uplant, x_train=x, streams=streams,
                 on_log=lambda t, means: logger.train_scalars(t, means, learner), log_every=cfg.log.every,
                 progress=progress)
     if device.type == "cuda":
@@ -124,7 +130,9 @@ def main(cfg) -> None:
     results = {"model": cfg.model.name, "n_seeds": cfg.n_seeds, "seeds": seeds, "n_train": cfg.data.n_train,
                "n_test": cfg.eval.n_test, "device": str(device), "dtype": cfg.dtype,
                "train_seconds": train_seconds, "data_seconds": data_seconds, "eval_seconds": eval_seconds,
-               "mm_per_px": plant.rig.mm_per_px((plant.box_lo + plant.box_hi) / 2)}
+               "mm_per_px": plant.rig.mm_per_px((plant.box_lo + plant.box_hi) / 2),
+               # what the learner cost a real robot: plant observations (moves) per training sample
+               "robot_moves_per_sample": float(learner.moves_per_sample.mean())}
     if hasattr(learner, "subcluster_counts"):
         counts = learner.subcluster_counts().to(torch.float64)
         live = counts[counts > 0]

@@ -138,6 +138,7 @@ class Learner:
             raise DataError(f"u_train has {S} seeds, the learner has {self.n_seeds}")
         u_half = plant.norm.u_half.to(u_train)
         running: Dict[str, torch.Tensor] = {}
+        moves = torch.zeros(S, device=self.device, dtype=self.dtype)
         t, next_check = 0, 0
         while t < N:
             if t == next_check:
@@ -145,6 +146,8 @@ class Learner:
             u_t = u_train[:, t]
             stats = self.step(torch.tensor(float(t + t_offset), device=self.device, dtype=self.dtype),
                              u_t, theta_train[:, t], plant, **{k: v[:, t] for k, v in streams.items()})
+            if "moves" in stats:
+                moves = moves + stats["moves"]
             if on_log is not None:
                 logged = {"err_px": ((stats.pop("v1") - u_t) * u_half).norm(dim=-1)}
                 x1 = stats.pop("x1")
@@ -160,6 +163,7 @@ class Learner:
                 n = log_every if t % log_every == 0 else t % log_every
                 on_log(t + t_offset, {k: v / n for k, v in running.items()})
                 running = {}
+        self.moves_per_sample = moves / max(N, 1)  # [S] robot moves per training sample
 
     @torch.no_grad()
     def train_step(self, t, u_t, theta_t, plant: UnitPlant, **streams) -> Dict[str, torch.Tensor]:

@@ -79,7 +79,7 @@ class KSOM(Learner):
         self.update_weights(u_t, h, lr["eta_w"])
         self.state["theta"] = self.state["theta"] + lr["eta_t"] * d_theta
         self.state["A"] = self.state["A"] + lr["eta_a"] * d_A
-        return {"v1": v1, "x1": x1}
+        return {"v1": v1, "x1": x1, "moves": torch.full_like(dv2, 2.0)}  # robot moves: coarse + fine
 
     @torch.no_grad()
     def adapt(self, u: torch.Tensor, result, plant: UnitPlant, criterion=None, theta_current=None) -> None:

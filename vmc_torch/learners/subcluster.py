@@ -125,7 +125,7 @@ class SubclusterSOM(Learner):
         self.new_subclusters(bank, new, mu, beta, N, u_t, theta_t)
         N = N + create.long()
         live = slot < N.unsqueeze(-1)
-        self.after_clustering(bank, h_sub, live, plant)
+        extra_moves = self.after_clustering(bank, h_sub, live, plant)
         # step 5: coarse movements of every sub-cluster, Eq. (23)
         A = bank["A"]
         theta0, _ = plant.command(bank["theta"] + _mv(A, (u_t.unsqueeze(1) - self.coarse_anchor(bank, mu))))
@@ -142,7 +142,9 @@ class SubclusterSOM(Learner):
         self._cond = None
         # the sub-cluster this sample fell into: beta, or the new one
         j = torch.where(create, N - 1, beta)
-        return {"v1": v1[self.seeds, j], "x1": x1[self.seeds, j]}
+        # robot moves this sample cost: a coarse and a fine move for every sub-cluster (+ extra)
+        moves = 2 * N.to(self.dtype) + extra_moves
+        return {"v1": v1[self.seeds, j], "x1": x1[self.seeds, j], "moves": moves}
 
     def new_subclusters(self, bank, new, mu, beta, N, u_t, theta_t) -> None:
         """Fill the slots `new` [S, C] (Case I / II(c)): theta = theta_t, A as `a_init` says."""
@@ -153,8 +155,10 @@ class SubclusterSOM(Learner):
         bank["theta"] = torch.where(new.unsqueeze(-1), theta_t.unsqueeze(1), bank["theta"])
         bank["A"] = torch.where(new.view(S, C, 1, 1), A0.unsqueeze(1), bank["A"])
 
-    def after_clustering(self, bank, h_sub, live, plant: UnitPlant) -> None:
-        """Hook after step 4 (sc re-observes the centres Eq. (22) moved); §4.2: nothing."""
+    def after_clustering(self, bank, h_sub, live, plant: UnitPlant):
+        """Hook after step 4 (sc re-observes the centres Eq. (22) moved) -> robot moves it made
+        [S]; §4.2: none."""
+        return 0.0
 
     def coarse_anchor(self, bank, mu) -> torch.Tensor:
         """Where Eq. (23) linearises: the winner's weight w_mu [S, 1, 4] (after Eq. (13))."""

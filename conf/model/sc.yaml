@@ -1,0 +1,23 @@
+# vmc_torch's own redundancy-preserving SOM (the default): §4.2's architecture with the changes
+# documented in vmc_torch/learners/redundant.py, each behind its own flag (README: ablation).
+name: sc
+lattice: [7, 7, 7]
+schedule: exponential
+eta_w: [1.0, 0.1]
+eta_t: [0.5, 0.5]
+eta_a: [0.9, 0.9]
+sigma: [3.0, 1.5]
+limiter: true
+a_init_scale: 0.1
+K: 1.0
+sigma_sub: 0.1
+capacity: 48
+a_init: nearest
+anchor: true
+jacobian: rls
+forget: 0.95
+ridge: 1.0e-4
+explore: 0.02
+min_moves: 50
+backtracks: 3
+limit_aware: true

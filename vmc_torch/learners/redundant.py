@@ -1,0 +1,149 @@
+"""vmc_torch's own redundancy-preserving SOM (`model=sc`): §4.2-4.4's architecture, changed where
+§4.2 as written misses Table III. Each change is a flag, documented beside the equation it
+departs from; the learner only commands the arm and looks (no model Jacobian, no internals).
+
+- anchor (Eq. 23): linearise sub-cluster j around where its own centre is *seen*, v^j (u_t at
+  creation, re-observed whenever Eq. (22) moves theta^j: one extra move per updated centre), so
+  theta_0 = theta^j + A^j (u_t - v^j) instead of around w_mu.
+- jacobian = "rls" (Eq. 26): A^j = Q R^-1 by least squares with forgetting over the displacement
+  pairs of the moves the arm makes (coarse: from the anchor; fine), R = sum lambda^k dv dv^T + ridge,
+  Q = sum lambda^k dtheta dv^T; "eq26" keeps the rank-one step.
+- explore (Eq. 24): a Gaussian joint perturbation (std, normalised) added to the training fine
+  move, so every image direction is excited (drawn per seed before training).
+- min_moves (§4.4): at test time only sub-clusters whose Jacobian has seen that many moves compete
+  (all compete where none has).
+- backtracks (Eq. 28): a test fine step that made the image error worse is halved, up to n times.
+- limit_aware (§4.4): candidates whose coarse output leaves the limits are dropped when another
+  is inside, and every coarse offset and fine step is scaled (direction kept) to stay inside, so
+  no output leaves the limits and the hard limiter never acts.
+"""
+from __future__ import annotations
+
+from typing import Dict, List
+
+import torch
+
+from ..criteria import Candidates
+from ..errors import ConfigError
+from .base import UnitPlant, step_into_limits
+from .subcluster import EPS_DV2, SubclusterSOM, _mv
+
+JACOBIAN_RULES = ("rls", "eq26")
+
+
+class RedundantSOM(SubclusterSOM):
+    """State adds v [S, L, C, 4] (image anchors), R [S, L, C, 4, 4], Q [S, L, C, 6, 4] (RLS
+    statistics) and moves [S, L, C] (displacement pairs each A^j has learnt from)."""
+
+    name = "sc"
+    BANK = ("theta", "A", "v", "R", "Q", "moves")
+
+    def __init__(self, *args, anchor: bool = True, jacobian: str = "rls", forget: float = 0.95,
+                 ridge: float = 1e-4, explore: float = 0.02, min_moves: int = 50, backtracks: int = 3,
+                 limit_aware: bool = True, **kwargs):
+        super().__init__(*args, **kwargs)
+        if jacobian not in JACOBIAN_RULES:
+            raise ConfigError(f"model.jacobian {jacobian!r} not supported. Available: {', '.join(JACOBIAN_RULES)}")
+        if not 0 < forget <= 1:
+            raise ConfigError(f"model.forget must be in (0, 1], got {forget}")
+        if not ridge > 0:
+            raise ConfigError(f"model.ridge must be > 0, got {ridge}")
+        if not explore >= 0:
+            raise ConfigError(f"model.explore must be >= 0 (normalised joint std), got {explore}")
+        if min_moves < 0 or backtracks < 0:
+            raise ConfigError(f"model.min_moves and model.backtracks must be >= 0, got {min_moves}, {backtracks}")
+        self.anchor, self.jacobian, self.forget, self.ridge = bool(anchor), jacobian, float(forget), float(ridge)
+        self.explore, self.min_moves, self.backtracks = float(explore), int(min_moves), int(backtracks)
+        self.limit_aware = bool(limit_aware)
+
+    def state_shapes(self):
+        S, L, n = self.n_seeds, self.lattice.size, self.n_joints
+        return {**super().state_shapes(), "v": (S, L, None, 4), "R": (S, L, None, 4, 4),
+                "Q": (S, L, None, n, 4), "moves": (S, L, None)}
+
+    def init_state(self, generators: List[torch.Generator]) -> None:
+        super().init_state(generators)
+        S, L, C, n = self.n_seeds, self.lattice.size, self.capacity, self.n_joints
+        z = lambda *shape: torch.zeros(S, L, C, *shape, device=self.device, dtype=self.dtype)
+        self.state.update(v=z(4), R=self._ridge_eye(S, L, C), Q=z(n, 4), moves=z())
+
+    def _ridge_eye(self, *lead) -> torch.Tensor:
+        return self.ridge * torch.eye(4, device=self.device, dtype=self.dtype).expand(*lead, 4, 4).clone()
+
+    def grow(self, capacity: int) -> None:
+        old = self.capacity
+        super().grow(capacity)
+        if self.capacity > old:  # a padded slot's R is the ridge, so it stays invertible
+            self.state["R"][:, :, old:] = self._ridge_eye(1, 1, 1)
+
+    def draw_streams(self, n: int, generator: torch.Generator) -> Dict[str, torch.Tensor]:
+        """The exploration perturbations of the training fine moves, [n, 6] (normalised)."""
+        return {"explore": self.explore * torch.randn((n, self.n_joints), generator=generator,
+                                                      device=self.device, dtype=self.dtype)}
+
+    # ------------------------------------------------------------------ training hooks
+    def new_subclusters(self, bank, new, mu, beta, N, u_t, theta_t) -> None:
+        super().new_subclusters(bank, new, mu, beta, N, u_t, theta_t)
+        S, C = new.shape
+        m = new.unsqueeze(-1)
+        bank["v"] = torch.where(m, u_t.unsqueeze(1), bank["v"])  # the anchor: where theta_t was seen
+        R0 = self._ridge_eye(S, C)
+        bank["R"] = torch.where(m.unsqueeze(-1), R0, bank["R"])
+        bank["Q"] = torch.where(m.unsqueeze(-1), bank["A"] @ R0, bank["Q"])  # so Q R^-1 = A at creation
+        bank["moves"] = torch.where(new, torch.zeros_like(bank["moves"]), bank["moves"])
+
+    def after_clustering(self, bank, h_sub, live, plant: UnitPlant):
+        """Re-observe every centre Eq. (22) moved: one robot move each (-> moves [S])."""
+        if not self.anchor:
+            return 0.0
+        moved = live & (h_sub > 1e-9)
+        v, _ = plant.observe(bank["theta"])
+        bank["v"] = torch.where(moved.unsqueeze(-1), v, bank["v"])
+        return moved.sum(-1).to(self.dtype)
+
+    def coarse_anchor(self, bank, mu) -> torch.Tensor:
+        return bank["v"] if self.anchor else super().coarse_anchor(bank, mu)
+
+    def fine_excitation(self, streams) -> torch.Tensor | float:
+        explore = streams.get("explore")
+        return 0.0 if explore is None else explore.unsqueeze(1)  # the same perturbation for each slot
+
+    def learn_jacobians(self, bank, live, theta0, v0, theta1, v1, lr) -> None:
+        if self.jacobian == "eq26":
+            super().learn_jacobians(bank, live, theta0, v0, theta1, v1, lr)
+            bank["moves"] = bank["moves"] + live
+            return
+        # the displacement pairs of this step's moves: coarse (from the anchor) and fine
+        pairs = [(theta1 - theta0, v1 - v0)]
+        if self.anchor:
+            pairs.append((theta0 - bank["theta"], v0 - bank["v"]))
+        lam = self.forget ** len(pairs)
+        m = live.to(self.dtype)[..., None, None]
+        R, Q = bank["R"], bank["Q"]
+        R_new, Q_new = lam * R + (1 - lam) * self._ridge_eye(*live.shape), lam * Q
+        for dtheta, dv in pairs:
+            R_new = R_new + dv.unsqueeze(-1) * dv.unsqueeze(-2)
+            Q_new = Q_new + dtheta.unsqueeze(-1) * dv.unsqueeze(-2)
+        bank["R"] = m * R_new + (1 - m) * R
+        bank["Q"] = m * Q_new + (1 - m) * Q
+        A_new = torch.linalg.solve(bank["R"], bank["Q"].transpose(-1, -2)).transpose(-1, -2)  # Q R^-1, R symmetric
+        bank["A"] = torch.where(live[..., None, None], A_new, bank["A"])
+        bank["moves"] = bank["moves"] + live * len(pairs)
+
+    # ------------------------------------------------------------------ solving
+    def candidates(self, u: torch.Tensor, theta_current=None):
+        c, mu = super().candidates(u, theta_current)
+        idx = self.seeds.view(-1, 1)
+        mask = c.mask
+        if self.min_moves > 0:  # only sub-clusters whose Jacobian has seen enough moves compete
+            trained = mask & (self.state["moves"][idx, mu] >= self.min_moves)
+            mask = torch.where(trained.any(-1, keepdim=True), trained, mask)
+        offset = c.theta0 - c.theta_centre
+        if self.anchor:  # Eq. (23) around the anchor v^j instead of w_mu
+            offset = _mv(c.A, u.unsqueeze(-2) - self.state["v"][idx, mu])
+        theta0 = c.theta_centre + offset
+        if self.limit_aware:
+            inside = mask & (theta0.abs() <= 1).all(-1)
+            mask = torch.where(inside.any(-1, keepdim=True), inside, mask)
+            theta0 = c.theta_centre + offset * step_into_limits(c.theta_centre, offset).unsqueeze(-1)
+        return Candidates(c.theta_centre, theta0, c.A, mask, c.cond, c.theta_current), mu
