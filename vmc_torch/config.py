@@ -113,6 +113,7 @@ class TrainApp:
     seed: int = 0
     device: str = "cpu"
     dtype: str = "float32"
+    threads: int = 1  # torch CPU threads: the step's tensors are small, extra threads only contend
 
 
 @dataclass
@@ -140,6 +141,7 @@ class EvaluateApp:
     chunk: int = 8192
     device: str = "cpu"
     dtype: str = "float32"
+    threads: int = 1  # torch CPU threads
 
 
 def register() -> None:
@@ -167,6 +169,7 @@ def validate_train_app(cfg) -> None:
     check_positive("eval.report_step", cfg.eval.report_step, minimum=0)
     check_positive("eval.chunk", cfg.eval.chunk)
     check_positive("log.every", cfg.log.every)
+    check_positive("threads", cfg.threads)
     if cfg.seed < 0:
         raise ConfigError(f"seed must be >= 0, got {cfg.seed}")
     m = cfg.model
@@ -204,6 +207,7 @@ def validate_evaluate_app(cfg) -> None:
     check_positive("report_step", cfg.report_step, minimum=0)
     check_positive("n_test", cfg.n_test)
     check_positive("chunk", cfg.chunk)
+    check_positive("threads", cfg.threads)
     if cfg.task.n_points is not None:
         check_positive("task.n_points", cfg.task.n_points, minimum=2)
     if not cfg.sigma > 0:

@@ -88,6 +88,7 @@ def main(cfg) -> None:
 
     validate_evaluate_app(cfg)
     device, dtype = resolve_device(cfg.device), resolve_dtype(cfg.dtype)
+    torch.set_num_threads(cfg.threads)
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     learner, plant, train_cfg, meta = load_learner(cfg.checkpoint, device, dtype)
     limiter = train_cfg.model.limiter if cfg.limiter is None else cfg.limiter

@@ -83,6 +83,7 @@ def main(cfg) -> None:
 
     validate_train_app(cfg)
     device, dtype = resolve_device(cfg.device), resolve_dtype(cfg.dtype)
+    torch.set_num_threads(cfg.threads)
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     plant = build_plant(cfg, device, dtype)
     seeds = [cfg.seed + k for k in range(cfg.n_seeds)]

@@ -206,21 +206,28 @@ class Learner:
             if k > 0:
                 step = (A @ (u - v).unsqueeze(-1)).squeeze(-1)  # Eq. (28)
                 if self.limit_aware:
+                    step = free_step(theta, step)
                     step = step * step_into_limits(theta, step).unsqueeze(-1)
                 new, outside = plant.command(theta + step)
                 v_new, x_new = plant.observe(new)
-                # backtracking: a fine step that made the image error worse is halved (fixed count,
-                # masked: a real arm moves only where `worse`)
-                err = (u - v).norm(dim=-1)
-                for _ in range(self.backtracks):
-                    worse = (u - v_new).norm(dim=-1) > err
-                    moves = moves + worse
-                    step = torch.where(worse.unsqueeze(-1), step / 2, step)
-                    half, half_out = plant.command(theta + step)
-                    v_half, x_half = plant.observe(half)
-                    pick = worse.unsqueeze(-1)
-                    new, v_new, x_new = torch.where(pick, half, new), torch.where(pick, v_half, v_new), torch.where(pick, x_half, x_new)
-                    outside = torch.where(worse, half_out, outside)
+                if self.backtracks:
+                    # a fine step that made the image error worse is halved (fixed count, masked: a
+                    # real arm moves only where `worse`); one still worse after the last halving is
+                    # undone (the arm goes back to where it was, one more move)
+                    err = (u - v).norm(dim=-1)
+                    for b in range(self.backtracks + 1):
+                        worse = (u - v_new).norm(dim=-1) > err
+                        moves = moves + worse
+                        pick = worse.unsqueeze(-1)
+                        if b == self.backtracks:
+                            new, v_new, x_new = torch.where(pick, theta, new), torch.where(pick, v, v_new), torch.where(pick, x, x_new)
+                            outside = outside & ~worse
+                            break
+                        step = torch.where(pick, step / 2, step)
+                        half, half_out = plant.command(theta + step)
+                        v_half, x_half = plant.observe(half)
+                        new, v_new, x_new = torch.where(pick, half, new), torch.where(pick, v_half, v_new), torch.where(pick, x_half, x_new)
+                        outside = torch.where(worse, half_out, outside)
                 theta, v, x = new, v_new, x_new
                 moves = moves + 1
             thetas.append(theta)
@@ -228,6 +235,13 @@ class Learner:
             xs.append(x)
             outs.append(outside)
         return ReachResult(torch.stack(thetas), torch.stack(vs), torch.stack(xs), torch.stack(outs), moves)
+
+
+def free_step(theta: torch.Tensor, step: torch.Tensor, tol: float = 1e-9) -> torch.Tensor:
+    """Drop the components of a step that push a joint already on its limit further out, so one
+    blocked joint does not freeze the others (then scale with step_into_limits): [..., 6]."""
+    blocked = ((theta >= 1 - tol) & (step > 0)) | ((theta <= -1 + tol) & (step < 0))
+    return torch.where(blocked, torch.zeros_like(step), step)
 
 
 def step_into_limits(theta: torch.Tensor, step: torch.Tensor) -> torch.Tensor:

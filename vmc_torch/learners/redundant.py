@@ -12,10 +12,12 @@ departs from; the learner only commands the arm and looks (no model Jacobian, no
   move, so every image direction is excited (drawn per seed before training).
 - min_moves (§4.4): at test time only sub-clusters whose Jacobian has seen that many moves compete
   (all compete where none has).
-- backtracks (Eq. 28): a test fine step that made the image error worse is halved, up to n times.
+- backtracks (Eq. 28): a test fine step that made the image error worse is halved, up to n times,
+  and undone if it is still worse (the arm goes back), so the image error never grows.
 - limit_aware (§4.4): candidates whose coarse output leaves the limits are dropped when another
-  is inside, and every coarse offset and fine step is scaled (direction kept) to stay inside, so
-  no output leaves the limits and the hard limiter never acts.
+  is inside; components that push a joint already on its limit outward are dropped, and what is
+  left of every coarse offset and fine step is scaled (direction kept) to stay inside, so no
+  output leaves the limits and the hard limiter never acts.
 """
 from __future__ import annotations
 
@@ -25,7 +27,7 @@ import torch
 
 from ..criteria import Candidates
 from ..errors import ConfigError
-from .base import UnitPlant, step_into_limits
+from .base import UnitPlant, free_step, step_into_limits
 from .subcluster import EPS_DV2, SubclusterSOM, _mv
 
 JACOBIAN_RULES = ("rls", "eq26")
@@ -145,5 +147,6 @@ class RedundantSOM(SubclusterSOM):
         if self.limit_aware:
             inside = mask & (theta0.abs() <= 1).all(-1)
             mask = torch.where(inside.any(-1, keepdim=True), inside, mask)
+            offset = free_step(c.theta_centre, offset)
             theta0 = c.theta_centre + offset * step_into_limits(c.theta_centre, offset).unsqueeze(-1)
         return Candidates(c.theta_centre, theta0, c.A, mask, c.cond, c.theta_current), mu

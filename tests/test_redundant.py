@@ -1,0 +1,592 @@
+"""Tests for vmc_torch's own redundancy-preserving SOM (`model=sc`, vmc_torch/learners/redundant.py):
+the image anchors (Eq. 23), the RLS Jacobians with forgetting (Eq. 26), the exploration stream
+(Eq. 24), min_moves / limit_aware candidate selection (§4.4), and the limit-aware, backtracking
+reach loop (Eq. 28).  Fast: float64, tiny lattices, a few hundred steps at most.
+"""
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from vmc_torch.errors import ConfigError
+from vmc_torch.lattice import Lattice, Schedules
+from vmc_torch.learners import RedundantSOM, UnitPlant
+from vmc_torch.learners.base import free_step, step_into_limits
+from vmc_torch.plant import Plant
+from vmc_torch.train import build_learner, seed_generators
+
+F64 = torch.float64
+SCHED = {"eta_w": [0.5, 0.1], "eta_t": [0.6, 0.3], "eta_a": [0.9, 0.5], "sigma": [1.0, 0.3]}
+SC_YAML = Path(__file__).resolve().parents[1] / "conf" / "model" / "sc.yaml"
+
+
+# ------------------------------------------------------------------------------------ fixtures
+@pytest.fixture(scope="module", autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def plant():
+    return Plant.default(device="cpu", dtype=F64)
+
+
+def _np(x):
+    return x.detach().cpu().numpy()
+
+
+def _sc_cfg(**over):
+    """conf/model/sc.yaml, shrunk for tests (3x3x3 lattice, softer spread) and overridden."""
+    cfg = OmegaConf.load(SC_YAML)
+    cfg.lattice = [3, 3, 3]
+    cfg.sigma = [2.0, 0.5]
+    for k, v in over.items():
+        cfg[k] = v
+    return cfg
+
+
+def _unit_data(plant, seeds, n):
+    """Each seed's own workspace stream (stream 1 of seed_generators, as train.py), unit coordinates:
+    (u [S, n, 4], theta [S, n, 6]).  Small chunks: the same per-seed independence, much faster."""
+    parts = [plant.sample_workspace(n, generator=g, chunk=4096) for g in seed_generators(seeds, "cpu", 1)]
+    norm = plant.normaliser
+    theta = torch.stack([p[0] for p in parts])
+    u = torch.stack([p[2] for p in parts])
+    return norm.u_to_unit(u), norm.theta_to_unit(theta)
+
+
+def _streams(learner, seeds, n):
+    """The learner's random streams drawn per seed (stream 2), stacked, as train.py does."""
+    per = [learner.draw_streams(n, g) for g in seed_generators(seeds, "cpu", 2)]
+    return {k: torch.stack([p[k] for p in per]) for k in per[0]}
+
+
+def _train(plant, cfg, seeds, data):
+    u, th = data
+    n = u.shape[1]
+    lr = build_learner(cfg, len(seeds), n, plant.n_joints, "cpu", F64)
+    lr.init_state(seed_generators(seeds, "cpu", 0))
+    lr.fit(u, th, UnitPlant(plant, limiter=cfg.limiter), streams=_streams(lr, seeds, n))
+    return lr
+
+
+def _same_padded_state(a, sa, b, sb, atol, what=""):
+    """Compare seed sa of learner a with seed sb of learner b after padding both to one capacity."""
+    C = max(a.capacity, b.capacity)
+    a.grow(C)
+    b.grow(C)
+    assert set(a.state) == set(b.state)
+    for k in a.state:
+        x, y = a.state[k][sa], b.state[k][sb]
+        if x.is_floating_point():
+            torch.testing.assert_close(x, y, rtol=0, atol=atol, msg=f"{what} {k}")
+        else:
+            assert torch.equal(x, y), f"{what} {k}"
+
+
+# ------------------------------------------------------------------------------------ 1. step_into_limits
+def _e(*vals, n=6):
+    v = torch.zeros(n, dtype=F64)
+    v[: len(vals)] = torch.tensor(vals, dtype=F64)
+    return v
+
+
+@pytest.mark.parametrize("theta,step,alpha", [
+    (_e(0.5), _e(1.0), 0.5),  # room 0.5 along +: half the step
+    (_e(0.5), _e(-3.0), 0.5),  # room 1.5 along -: 1.5 / 3
+    (_e(-0.25), _e(-1.5), 0.5),  # room 0.75 along -
+    (_e(0.0, 0.2), _e(0.3, -0.2), 1.0),  # already inside: the whole step
+    (_e(0.7, -0.3), _e(0.0), 1.0),  # zero step
+    (_e(0.5, -0.8, 0.0, 0.9), _e(1.0, -0.4, 0.1, 0.5), 0.2),  # min over joints: 0.5, 0.5, 1, 0.2
+    (_e(1.0), _e(0.1), 0.0),  # at the limit, pushing out: no room
+    (_e(1.0), _e(-0.1), 1.0),  # at the limit, pulling in: the whole step
+    (_e(0.3), _e(1e-13), 1.0),  # below the 1e-12 guard: treated as zero
+])
+def test_step_into_limits_hand_worked(theta, step, alpha):
+    got = step_into_limits(theta, step)
+    assert got.shape == ()
+    assert float(got) == pytest.approx(alpha, abs=1e-15)
+    assert float((theta + got * step).abs().max()) <= 1 + 1e-15
+
+
+def test_step_into_limits_batched_hits_the_limit():
+    g = torch.Generator().manual_seed(3)
+    theta = 1.8 * torch.rand(5, 7, 6, generator=g, dtype=F64) - 0.9
+    step = 2.0 * torch.randn(5, 7, 6, generator=g, dtype=F64)
+    alpha = step_into_limits(theta, step)
+    assert alpha.shape == (5, 7)
+    # the reference: per joint, the largest a with |theta + a step| <= 1, min over joints, clamp to 1
+    th, st = _np(theta), _np(step)
+    ref = np.ones((5, 7))
+    for i in range(5):
+        for j in range(7):
+            for k in range(6):
+                if st[i, j, k] > 0:
+                    ref[i, j] = min(ref[i, j], (1 - th[i, j, k]) / st[i, j, k])
+                elif st[i, j, k] < 0:
+                    ref[i, j] = min(ref[i, j], (-1 - th[i, j, k]) / st[i, j, k])
+    np.testing.assert_allclose(_np(alpha), ref, rtol=0, atol=1e-14)
+    out = theta + alpha.unsqueeze(-1) * step
+    assert float(out.abs().max()) <= 1 + 1e-12
+    # where the step was scaled, some joint lands exactly on a limit
+    scaled = alpha < 1
+    assert int(scaled.sum()) > 5
+    np.testing.assert_allclose(_np(out.abs().amax(-1)[scaled]), 1.0, rtol=0, atol=1e-12)
+
+
+# ------------------------------------------------------------------------------------ 2. RLS
+def _hand_bank(lr, g, A0_scale=0.1):
+    """S = 1, C = 2: slot 0 live, slot 1 dead; R = ridge I and Q = A R as at creation."""
+    A0 = A0_scale * torch.randn(1, 2, 6, 4, generator=g, dtype=F64)
+    R = lr.ridge * torch.eye(4, dtype=F64).expand(1, 2, 4, 4).clone()
+    return {"theta": 0.3 * torch.randn(1, 2, 6, generator=g, dtype=F64), "A": A0.clone(),
+            "v": 0.3 * torch.randn(1, 2, 4, generator=g, dtype=F64), "R": R, "Q": A0 @ R,
+            "moves": torch.zeros(1, 2, dtype=F64)}
+
+
+def _feed(lr, bank, A_true, n, g, log):
+    """n calls of learn_jacobians with exact pairs dtheta = A_true dv for slot 0 (coarse pair from the
+    anchor, fine pair); log gets (dtheta, dv) of each call's pairs as learn_jacobians would see them."""
+    live = torch.tensor([[True, False]])
+    for _ in range(n):
+        v0 = bank["v"] + 0.2 * torch.randn(1, 2, 4, generator=g, dtype=F64)
+        v1 = v0 + 0.1 * torch.randn(1, 2, 4, generator=g, dtype=F64)
+        theta0 = bank["theta"] + (A_true @ (v0 - bank["v"]).unsqueeze(-1)).squeeze(-1)
+        theta1 = theta0 + (A_true @ (v1 - v0).unsqueeze(-1)).squeeze(-1)
+        pairs = [(theta1 - theta0, v1 - v0)]
+        if lr.anchor:
+            pairs.append((theta0 - bank["theta"], v0 - bank["v"]))
+        log.append([(_np(dth[0, 0]), _np(dv[0, 0])) for dth, dv in pairs])
+        lr.learn_jacobians(bank, live, theta0, v0, theta1, v1, lr.schedules.values(torch.tensor(0.0, dtype=F64)))
+
+
+def _wls(A0, ridge, forget, log):
+    """Closed form: lam = forget ** pairs-per-call, weights lam^(n-k) on call k's pairs;
+    R = ridge I + sum w dv dv^T, Q = lam^n A0 ridge + sum w dtheta dv^T, A = Q R^-1."""
+    n = len(log)
+    lam = forget ** len(log[0])
+    R = ridge * np.eye(4)
+    Q = lam ** n * A0 * ridge
+    for k, pairs in enumerate(log, start=1):
+        w = lam ** (n - k)
+        for dth, dv in pairs:
+            R = R + w * np.outer(dv, dv)
+            Q = Q + w * np.outer(dth, dv)
+    return Q @ np.linalg.inv(R)
+
+
+def _rls_learner(anchor, forget, ridge=1e-9):
+    return RedundantSOM(Lattice((2, 2, 2)), 1, Schedules(SCHED, 10), capacity=2, dtype=F64, anchor=anchor,
+                        jacobian="rls", forget=forget, ridge=ridge)
+
+
+@pytest.mark.parametrize("anchor", [True, False])
+@pytest.mark.parametrize("forget", [1.0, 0.95])
+def test_rls_recovers_linear_map(anchor, forget):
+    lr = _rls_learner(anchor, forget)
+    g = torch.Generator().manual_seed(10)
+    bank = _hand_bank(lr, g)
+    dead = {k: v[:, 1].clone() for k, v in bank.items()}
+    A0 = _np(bank["A"][0, 0]).copy()
+    A_true = torch.randn(6, 4, generator=g, dtype=F64)
+    log = []
+    _feed(lr, bank, A_true, 12, g, log)
+    per_call = 2 if anchor else 1
+    torch.testing.assert_close(bank["A"][0, 0], A_true, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(_np(bank["A"][0, 0]), _wls(A0, lr.ridge, forget, log), rtol=0, atol=1e-9)
+    assert float(bank["moves"][0, 0]) == 12 * per_call
+    for k, v in dead.items():  # the dead slot is left alone (R stays the ridge, so it is solvable)
+        assert torch.equal(bank[k][:, 1], v), k
+    # R, Q are the forgetting-weighted sums (R keeps exactly ridge I underneath)
+    lam = forget ** per_call
+    R_ref = lr.ridge * np.eye(4) + sum(lam ** (len(log) - k) * sum(np.outer(dv, dv) for _, dv in p)
+                                       for k, p in enumerate(log, start=1))
+    np.testing.assert_allclose(_np(bank["R"][0, 0]), R_ref, rtol=1e-12, atol=1e-15)
+
+
+@pytest.mark.parametrize("anchor", [True, False])
+def test_rls_forgetting_tracks_a_new_map(anchor):
+    """After switching A_true -> A_true2, forget = 0.95 follows within a few dozen pairs (the closed
+    form weighted least squares), forget = 1 stays a mixture of both maps."""
+    g0 = torch.Generator().manual_seed(4)
+    A1 = torch.randn(6, 4, generator=g0, dtype=F64)
+    A2 = A1 + torch.randn(6, 4, generator=g0, dtype=F64)
+    gap = float((A1 - A2).norm())
+    rel = {}
+    for forget in (0.95, 1.0):
+        lr = _rls_learner(anchor, forget, ridge=1e-6)
+        g = torch.Generator().manual_seed(11)
+        bank = _hand_bank(lr, g)
+        A0 = _np(bank["A"][0, 0]).copy()
+        log = []
+        _feed(lr, bank, A1, 20, g, log)
+        torch.testing.assert_close(bank["A"][0, 0], A1, rtol=0, atol=1e-4)
+        n2 = 40 if anchor else 80  # 80 pairs either way
+        _feed(lr, bank, A2, n2, g, log)
+        np.testing.assert_allclose(_np(bank["A"][0, 0]), _wls(A0, lr.ridge, forget, log), rtol=0, atol=1e-8)
+        rel[forget] = float((bank["A"][0, 0] - A2).norm()) / gap
+    # 80 pairs after the switch, lambda^80 = 0.95^80 = 0.017: the old map's share is a few per cent
+    assert rel[0.95] < 0.05, rel
+    assert rel[1.0] > 0.1, rel
+
+
+# ------------------------------------------------------------------------------------ 3. anchors
+def test_anchor_reobserved_after_eq22_and_moves(plant):
+    """Neuron 0 always wins (u_t near w_0, the others far); constant eta_t = 0.5; K = 0.5."""
+    sched = Schedules({"eta_w": [1e-9, 1e-9], "eta_t": [0.5, 0.5], "eta_a": [0.5, 0.5], "sigma": [1.0, 1.0]},
+                      100, "constant")
+    lr = RedundantSOM(Lattice((2, 2, 2)), 1, sched, K=0.5, sigma_sub=0.1, capacity=16, dtype=F64, explore=0.0)
+    lr.init_state([torch.Generator().manual_seed(0)])
+    u0 = torch.tensor([0.1, -0.2, 0.15, -0.1], dtype=F64)
+    lr.state["w"][0] = u0 + 10.0
+    lr.state["w"][0, 0] = u0
+    up = UnitPlant(plant, limiter=True)
+    t = [0]
+
+    def step(theta, du):
+        u_t = (u0 + torch.tensor(du, dtype=F64)).view(1, 4)
+        out = lr.train_step(float(t[0]), u_t, theta.view(1, 6), up)
+        t[0] += 1
+        assert int(lr.state["count"][0, 1:].sum()) == 0  # only neuron 0 ever won
+        return float(out["moves"][0]), u_t[0]
+
+    def seen(j):
+        return up.observe(lr.state["theta"][0, 0, j])[0]
+
+    th_a = _e(0.3, -0.2, 0.1, 0.0, 0.2, -0.1)
+    moves, u_t = step(th_a, [0.01, 0, 0, 0])  # Case I
+    assert int(lr.state["count"][0, 0]) == 1 and moves == 2.0  # coarse + fine, no re-observation
+    assert torch.equal(lr.state["v"][0, 0, 0], u_t)  # the anchor is where theta_t was seen: u_t
+    assert float((u_t - seen(0)).norm()) > 0.05  # (u_t was not seen at theta_t: the check means something)
+
+    moves, _ = step(th_a + _e(0.2), [0.0, 0.01, 0, 0])  # d = 0.2 < K: Eq. (22) moves centre 0
+    torch.testing.assert_close(lr.state["theta"][0, 0, 0], th_a + _e(0.1), rtol=0, atol=1e-15)
+    assert moves == 2 * 1 + 1
+    torch.testing.assert_close(lr.state["v"][0, 0, 0], seen(0), rtol=0, atol=1e-12)
+
+    th_b = _e(-0.4, 0.5, -0.3, 0.2, 0.0, 0.4)
+    v_before = lr.state["v"][0, 0, 0].clone()
+    moves, u_t = step(th_b, [0, 0, 0.02, 0])  # far from centre 0: Case II(c)
+    assert int(lr.state["count"][0, 0]) == 2 and moves == 2 * 2
+    assert torch.equal(lr.state["v"][0, 0, 1], u_t)
+    assert torch.equal(lr.state["v"][0, 0, 0], v_before)
+
+    moves, _ = step(th_b + _e(0, 0, 0.2), [0, 0, 0, 0.01])  # beta = 1; h for slot 0 = exp(-50): not moved
+    assert moves == 2 * 2 + 1
+    torch.testing.assert_close(lr.state["v"][0, 0, 1], seen(1), rtol=0, atol=1e-12)
+    assert torch.equal(lr.state["v"][0, 0, 0], v_before)
+
+    lr.sigma_sub = 1.0  # now Eq. (22) moves both centres: two re-observations
+    moves, _ = step(th_b + _e(0, 0.1, 0.2), [0, 0, 0, 0])
+    assert moves == 2 * 2 + 2
+    for j in (0, 1):
+        torch.testing.assert_close(lr.state["v"][0, 0, j], seen(j), rtol=0, atol=1e-12)
+    assert float((lr.state["v"][0, 0, 0] - v_before).norm()) > 1e-6
+
+
+# ------------------------------------------------------------------------------------ 4. seeds
+N_SEEDRUN = 150
+
+
+@pytest.fixture(scope="module")
+def seed_runs(plant):
+    cfg = _sc_cfg()
+    seeds = [0, 1, 2]
+    batched = _train(plant, cfg, seeds, _unit_data(plant, seeds, N_SEEDRUN))
+    single = [_train(plant, cfg, [s], _unit_data(plant, [s], N_SEEDRUN)) for s in seeds]
+    return {"cfg": cfg, "batched": batched, "single": single}
+
+
+def test_explore_streams_per_seed(plant):
+    lr = build_learner(_sc_cfg(), 3, 10, plant.n_joints, "cpu", F64)
+    st = _streams(lr, [0, 1, 2], 10)["explore"]
+    assert st.shape == (3, 10, 6)
+    alone = _streams(lr, [2], 10)["explore"]
+    assert torch.equal(st[2], alone[0])  # seed 2's stream does not depend on the seeds before it
+    assert not torch.equal(st[0], st[1])
+    big = lr.draw_streams(20000, torch.Generator().manual_seed(0))["explore"]
+    assert float(big.std()) == pytest.approx(0.02, rel=0.03)  # std = model.explore (normalised)
+
+
+def test_batched_seeds_equal_separate_runs(seed_runs):
+    batched = seed_runs["batched"]
+    for s, single in enumerate(seed_runs["single"]):
+        _same_padded_state(batched, s, single, 0, atol=1e-6, what=f"seed {s}")
+    st = batched.state
+    assert {"v", "R", "Q", "moves"} <= set(st)
+    assert int(st["count"].max()) > 1 and float(st["moves"].max()) > 10  # the run learnt something
+    assert not torch.equal(st["A"][0], st["A"][1])
+
+
+def test_same_seed_twice_identical(plant, seed_runs):
+    again = _train(plant, seed_runs["cfg"], [1], _unit_data(plant, [1], N_SEEDRUN))
+    first = seed_runs["single"][1]
+    C = max(again.capacity, first.capacity)
+    again.grow(C)
+    first.grow(C)
+    for k in first.state:
+        assert torch.equal(again.state[k], first.state[k]), k
+
+
+def test_explore_changes_training(plant):
+    """The explore stream reaches the fine move: explore = 0 gives a different network."""
+    data = _unit_data(plant, [0], 40)
+    a = _train(plant, _sc_cfg(), [0], data)
+    b = _train(plant, _sc_cfg(explore=0.0), [0], data)
+    assert torch.equal(a.state["w"], b.state["w"])  # Eq. (13) does not see the arm
+    assert float((a.state["A"] - b.state["A"]).abs().max()) > 1e-4
+
+
+# ------------------------------------------------------------------------------------ 5. bank growth
+def test_bank_growth_equals_large_capacity(plant):
+    """capacity 2 grows (twice, the second time with live sub-clusters) and matches capacity 48:
+    the padded R slots are ridge I, so the batched solve never sees a singular matrix."""
+    data = _unit_data(plant, [0], 120)
+    over = dict(lattice=[2, 2, 2], K=0.3)
+    small = _train(plant, _sc_cfg(capacity=2, **over), [0], data)
+    big = _train(plant, _sc_cfg(capacity=48, **over), [0], data)
+    assert small.capacity > 16  # 2 -> 16 at the first check, then again with live data
+    assert int(small.state["count"].max()) > 8
+    C = min(small.capacity, big.capacity)
+    for k in small.state:
+        a, b = small.state[k], big.state[k]
+        if k in small.BANK:
+            torch.testing.assert_close(a[:, :, :C], b[:, :, :C], rtol=0, atol=1e-12, msg=k)
+        else:
+            torch.testing.assert_close(a, b, rtol=0, atol=1e-12, msg=k)
+    ridge = small.ridge * torch.eye(4, dtype=F64)
+    for lr in (small, big):
+        dead = torch.arange(lr.capacity) >= lr.state["count"].unsqueeze(-1)  # [S, L, C]
+        assert torch.equal(lr.state["R"][dead], ridge.expand(int(dead.sum()), 4, 4))
+        for k in ("theta", "A", "Q", "v", "moves"):
+            assert int(torch.count_nonzero(lr.state[k][dead])) == 0, k
+
+
+# ------------------------------------------------------------------------------------ 6. candidates
+def _hand_sc(**kw):
+    """Neuron 3 holds 3 live sub-clusters (slot 3 dead) and is the only live neuron near u."""
+    lr = RedundantSOM(Lattice((2, 2, 2)), 1, Schedules(SCHED, 10), capacity=4, dtype=F64, **kw)
+    lr.init_state([torch.Generator().manual_seed(0)])
+    w = torch.full((8, 4), 5.0, dtype=F64)
+    w[3] = torch.tensor([0.1, 0.2, -0.1, 0.0], dtype=F64)
+    lr.state["w"] = w.unsqueeze(0)
+    lr.state["count"][0, 3] = 3
+    A = torch.zeros(4, 6, 4, dtype=F64)
+    for j, a in enumerate((4.0, 2.0, 3.0)):
+        A[j, 0, 0] = a  # u[0] drives joint 0
+        A[j, 1, 1] = 0.5  # u[1] drives joint 1
+        A[j, 2, 0] = 1.0  # and u[0] joint 2 too, so that scaling (direction kept) differs from a clamp
+    lr.state["A"][0, 3] = A
+    lr.state["v"][0, 3, :3] = torch.tensor([[0.0, 0.2, 0.0, 0.0], [0.1, 0.0, 0.0, 0.0], [-0.1, 0.2, 0.0, 0.0]],
+                                           dtype=F64)
+    lr.state["theta"][0, 3, :3] = torch.tensor([[0.8, 0.0, 0.1, 0, 0, 0], [0.0, -0.5, 0, 0, 0, 0],
+                                                [-0.2, 0.3, 0, 0, 0.4, 0]], dtype=F64)
+    lr._cond = None
+    return lr
+
+
+U_HAND = torch.tensor([[[0.1, 0.2, 0.0, 0.0]]], dtype=F64)  # [1, 1, 4] = w_3
+# offsets A^j (u - v^j) (anchor): slot 0: joints 0, 2 +0.4, +0.1 -> 1.2 (outside), 0.2; slot 1: joint 1 +0.1
+# -> -0.4; slot 2: joints 0, 2 +0.6, +0.2 -> 0.4, 0.2
+
+
+def test_candidates_anchor_coarse_output():
+    for anchor in (True, False):
+        lr = _hand_sc(anchor=anchor, min_moves=0, limit_aware=False)
+        c, mu = lr.candidates(U_HAND)
+        assert mu.tolist() == [[3]]
+        th, A, v, w = lr.state["theta"][0, 3], lr.state["A"][0, 3], lr.state["v"][0, 3], lr.state["w"][0, 3]
+        anchor_pt = v if anchor else w.expand(4, 4)  # Eq. (23) around v^j, or around w_mu (§4.2)
+        expect = th + (A @ (U_HAND[0, 0] - anchor_pt).unsqueeze(-1)).squeeze(-1)
+        torch.testing.assert_close(c.theta0[0, 0], expect, rtol=0, atol=1e-12)
+        assert c.mask[0, 0].tolist() == [True, True, True, False]
+    c, _ = _hand_sc(anchor=True, min_moves=0, limit_aware=False).candidates(U_HAND)
+    torch.testing.assert_close(c.theta0[0, 0, :3, :3], torch.tensor([[1.2, 0.0, 0.2], [0.0, -0.4, 0.0],
+                                                                     [0.4, 0.3, 0.2]], dtype=F64), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("moves,expect", [
+    ([60, 10, 70], [True, False, True, False]),  # only the trained compete
+    ([50, 49, 10], [True, False, False, False]),  # >= min_moves
+    ([10, 10, 49], [True, True, True, False]),  # none trained: all live compete (fallback)
+])
+def test_candidates_min_moves(moves, expect):
+    lr = _hand_sc(min_moves=50, limit_aware=False)
+    lr.state["moves"][0, 3, :3] = torch.tensor(moves, dtype=F64)
+    lr.state["moves"][0, 3, 3] = 1000.0  # a dead slot never becomes live
+    c, _ = lr.candidates(U_HAND)
+    assert c.mask[0, 0].tolist() == expect
+
+
+def test_candidates_limit_aware_masks_and_scales():
+    lr = _hand_sc(min_moves=0, limit_aware=True)
+    c, _ = lr.candidates(U_HAND)
+    assert c.mask[0, 0].tolist() == [False, True, True, False]  # slot 0's 1.2 leaves; 1 and 2 inside
+    th0 = c.theta0[0, 0]
+    # inside candidates are untouched; slot 0 is scaled along its offset to the limit: alpha = 0.2 / 0.4
+    torch.testing.assert_close(th0[1, :2], torch.tensor([0.0, -0.4], dtype=F64), rtol=0, atol=1e-12)
+    torch.testing.assert_close(th0[2, :2], torch.tensor([0.4, 0.3], dtype=F64), rtol=0, atol=1e-12)
+    torch.testing.assert_close(th0[0], torch.tensor([1.0, 0.0, 0.15, 0, 0, 0], dtype=F64), rtol=0, atol=1e-12)
+    # lazy arm from slot 0's centre: slot 0 would be the nearest, but it is masked -> slot 1 (0.95 vs 1.12)
+    tc = lr.state["theta"][0, 3, 0].view(1, 1, 6)
+    theta0, _ = lr.query(U_HAND, "la", tc)
+    torch.testing.assert_close(theta0[0, 0], th0[1], rtol=0, atol=0)
+    # with the limit check off, the same hand bank yields slot 0 unmasked and outside
+    c_off, _ = _hand_sc(min_moves=0, limit_aware=False).candidates(U_HAND)
+    assert c_off.mask[0, 0].tolist() == [True, True, True, False] and float(c_off.theta0.abs().max()) > 1.1
+    theta0_off, _ = _hand_sc(min_moves=0, limit_aware=False).query(U_HAND, "la", tc)
+    assert float(theta0_off[0, 0, 0]) == pytest.approx(1.2, abs=1e-12)
+
+
+def test_candidates_limit_aware_all_outside_are_scaled():
+    lr = _hand_sc(min_moves=0, limit_aware=True)
+    lr.state["A"][0, 3, 0, 0, 0] = 8.0  # slot 0: joint 0 0.8 + 0.8 = 1.6
+    lr.state["A"][0, 3, 1, 1, 1] = -4.0  # slot 1: joint 1 -0.5 - 0.8 = -1.3
+    lr.state["A"][0, 3, 2, 0, 0] = 7.5  # slot 2: joint 0 -0.2 + 1.5 = 1.3
+    c, _ = lr.candidates(U_HAND)
+    assert c.mask[0, 0].tolist() == [True, True, True, False]  # none inside: all live compete
+    th, A, v = lr.state["theta"][0, 3, :3], lr.state["A"][0, 3, :3], lr.state["v"][0, 3, :3]
+    offset = (A @ (U_HAND[0, 0] - v).unsqueeze(-1)).squeeze(-1)
+    torch.testing.assert_close((th + offset)[:, :2], torch.tensor([[1.6, 0.0], [0.0, -1.3], [1.3, 0.3]],
+                                                                  dtype=F64), rtol=0, atol=1e-12)
+    th0 = c.theta0[0, 0, :3]
+    assert float(th0.abs().max()) <= 1 + 1e-12
+    # theta^j + alpha_j offset_j, alpha by hand: 0.2 / 0.8, -0.5 / -0.8, 1.2 / 1.5 (the binding joint)
+    alpha = torch.tensor([0.25, 0.625, 0.8], dtype=F64)
+    torch.testing.assert_close(th0, th + alpha.unsqueeze(-1) * offset, rtol=0, atol=1e-12)
+    torch.testing.assert_close(th0[:, :3], torch.tensor([[1.0, 0.0, 0.125], [0.0, -1.0, 0.0], [1.0, 0.3, 0.16]],
+                                                        dtype=F64), rtol=0, atol=1e-12)
+
+
+# ------------------------------------------------------------------------------------ 7. reach
+@pytest.fixture(scope="module")
+def trained(plant):
+    """A 3x3x3 sc network after 300 steps, and 200 test targets (unit)."""
+    lr = _train(plant, _sc_cfg(min_moves=10), [0], _unit_data(plant, [0], 300))
+    g = torch.Generator().manual_seed(77)
+    _, x, _ = plant.sample_workspace(200, generator=g, chunk=4096)
+    u = plant.normaliser.u_to_unit(plant.project(x)).unsqueeze(0)  # [1, 200, 4]
+    return lr, u
+
+
+def _image_err(res, u):
+    return (res.v - u).norm(dim=-1)  # [k+1, S, T]
+
+
+def test_reach_limit_aware_stays_inside(plant, trained):
+    lr, u = trained
+    up = UnitPlant(plant, limiter=True)
+    lr.limit_aware, lr.backtracks = True, 0
+    res = lr.reach(u, up, "ma", None, fine_steps=3)
+    assert not bool(res.outside.any())
+    assert float(res.theta.abs().max()) <= 1.0
+    assert torch.equal(res.moves, torch.full_like(res.moves, 4.0))  # no backtracking: 1 + fine_steps
+    # the same network without the limit check asks for more than the limits somewhere
+    lr.limit_aware = False
+    try:
+        off = lr.reach(u, up, "ma", None, fine_steps=3)
+    finally:
+        lr.limit_aware = True
+    assert int(off.outside.any(0).sum()) > 0
+    # without the hard limiter either, a limit-aware network still never leaves
+    res_free = lr.reach(u, UnitPlant(plant, limiter=False), "ma", None, fine_steps=3)
+    assert float(res_free.theta.abs().max()) <= 1.0 and not bool(res_free.outside.any())
+
+
+def _backtrack_reference(lr, up, u, res, bt):
+    """Eq. (28) with limit-aware scaling and backtracking, one target and one fine step at a time,
+    from the reach's own theta_{k-1}, v_{k-1}: -> (theta [k, T, 6], v [k, T, 4], moves [T], halvings [k, T],
+    frozen [T]).  frozen: some scaled step was < 1e-9 (a joint on its limit, pushed outward: alpha ~ 0);
+    there "worse" compares two equal errors up to rounding, so the halving count is a coin toss."""
+    _, A = lr.query(u, "ma", None)
+    K, T = res.theta.shape[0] - 1, u.shape[1]
+    theta = torch.empty(K, T, 6, dtype=F64)
+    v = torch.empty(K, T, 4, dtype=F64)
+    halvings = torch.zeros(K, T, dtype=torch.long)
+    frozen = torch.zeros(T, dtype=torch.bool)
+    for k in range(1, K + 1):
+        for i in range(T):
+            th_prev, v_prev, target = res.theta[k - 1, 0, i], res.v[k - 1, 0, i], u[0, i]
+            step = A[0, i] @ (target - v_prev)
+            step = free_step(th_prev, step)
+            step = step * step_into_limits(th_prev, step)
+            frozen[i] |= float(step.norm()) < 1e-9
+            e_prev = float((target - v_prev).norm())
+            cand = th_prev + step
+            seen = up.observe(cand)[0]
+            for b in range(bt + 1 if bt else 0):  # backtracks=0: no check at all
+                if float((target - seen).norm()) <= e_prev:
+                    break
+                halvings[k - 1, i] += 1
+                if b == bt:  # still worse after the last halving: undone, the arm goes back
+                    cand, seen = th_prev, v_prev
+                    break
+                step = step / 2
+                cand = th_prev + step
+                seen = up.observe(cand)[0]
+            theta[k - 1, i], v[k - 1, i] = cand, seen
+    moves = 1 + (1 + halvings).sum(0).to(F64)
+    return theta, v, moves, halvings, frozen
+
+
+def test_reach_backtracking(plant, trained):
+    lr, u = trained
+    up = UnitPlant(plant, limiter=True)
+    fine = 3
+    frac, final, n_frozen = {}, {}, {}
+    for bt in (0, 3):
+        lr.limit_aware, lr.backtracks = True, bt
+        res = lr.reach(u, up, "ma", None, fine_steps=fine)
+        assert not bool(res.outside.any()) and float(res.theta.abs().max()) <= 1.0
+        theta, v, moves, halvings, frozen = _backtrack_reference(lr, up, u, res, bt)
+        torch.testing.assert_close(res.theta[1:, 0], theta, rtol=0, atol=1e-12)
+        torch.testing.assert_close(res.v[1:, 0], v, rtol=0, atol=1e-12)
+        n_frozen[bt] = int(frozen.sum())
+        assert torch.equal(res.moves[0, ~frozen], moves[~frozen])  # coarse + fine + one per halving
+        most = 1 + fine * (2 + bt) if bt else 1 + fine  # halvings, plus the move back of an undone step
+        assert bool((res.moves >= 1 + fine).all()) and bool((res.moves <= most).all())
+        err = _image_err(res, u)[:, 0]  # [k+1, T]
+        grew = err[1:] > err[:-1]
+        if bt:  # a step still worse after every halving is undone: the error never grows
+            assert not bool(grew.any())
+        frac[bt] = float((~grew).all(0).to(F64).mean())
+        final[bt] = float(err[-1].mean())
+        if bt:
+            assert int(halvings.sum()) > 50  # backtracking acted
+    lr.backtracks = 3
+    print(f"\nfraction of targets whose image error never grows over {fine} fine steps: "
+          f"backtracks=0 {frac[0]:.3f}, backtracks=3 {frac[3]:.3f}; final mean error (unit) {final}; "
+          f"targets with a frozen step (a joint on its limit) {n_frozen}")
+    assert frac[3] > frac[0] + 0.03, frac
+    assert final[3] < 0.9 * final[0], final
+
+
+# ------------------------------------------------------------------------------------ 8. flags
+def test_flags_change_the_jacobians(plant):
+    data = _unit_data(plant, [0], 30)
+    base = _train(plant, _sc_cfg(), [0], data)
+    eq26 = _train(plant, _sc_cfg(jacobian="eq26"), [0], data)
+    no_anchor = _train(plant, _sc_cfg(anchor=False), [0], data)
+    for other in (eq26, no_anchor):
+        assert torch.equal(other.state["count"], base.state["count"])
+        assert float((other.state["A"] - base.state["A"]).abs().max()) > 1e-3
+    # moves per step: rls with anchors learns from 2 pairs a step, eq26 and rls without anchors from 1
+    assert float(base.state["moves"].sum()) == 2 * float(eq26.state["moves"].sum())
+    assert float(no_anchor.state["moves"].sum()) == float(eq26.state["moves"].sum())
+    # eq26 keeps R, Q at their creation values (ridge I, A R) only through new_subclusters
+    live = torch.arange(eq26.capacity) < eq26.state["count"].unsqueeze(-1)
+    assert torch.equal(eq26.state["R"][live], eq26.ridge * torch.eye(4, dtype=F64).expand(int(live.sum()), 4, 4))
+
+
+@pytest.mark.parametrize("option,value", [("jacobian", "x"), ("forget", 0.0), ("forget", 1.5), ("ridge", 0.0),
+                                          ("ridge", -1e-4), ("explore", -1.0)])
+def test_bad_values_raise_config_error(option, value):
+    with pytest.raises(ConfigError, match=option):
+        build_learner(_sc_cfg(**{option: value}), 1, 10, 6, "cpu", F64)
+    with pytest.raises(ConfigError, match=f"model.{option}"):
+        RedundantSOM(Lattice((2, 2, 2)), 1, Schedules(SCHED, 10), dtype=F64, **{option: value})
