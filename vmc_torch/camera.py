@@ -485,7 +485,9 @@ class FrozenRig:
     def _pixels(self, x_c: torch.Tensor) -> torch.Tensor:
         f, kappa1, scale, centre = ((self.f, self.kappa1, self.scale, self.centre) if x_c.dtype == self.f.dtype
                                     else (t.to(x_c) for t in (self.f, self.kappa1, self.scale, self.centre)))
-        xy_u = f * x_c[..., :2] / x_c[..., 2:3]  # pinhole, [..., 2, 2] mm
+        # pinhole, [..., 2, 2] mm; depth floored at 1 um so a point on or behind the image plane
+        # (never `visible`) still projects to finite pixels instead of inf/NaN
+        xy_u = f * x_c[..., :2] / x_c[..., 2:3].clamp_min(1e-6)
         a = kappa1 * xy_u.square().sum(-1)  # [..., 2]
         # invert Tsai's distortion as TsaiCamera.distort, from the closer start s = 1 / (1 + a):
         # its error is O(a^2), so FAST_NEWTON_STEPS reach the same root to rounding

@@ -17,17 +17,27 @@ from .errors import CheckpointError
 FORMAT = "vmc_torch/1"
 
 
+def _rounded(value):
+    """Floats to 6 significant digits, so the fingerprint is the same in float32 and float64."""
+    if isinstance(value, float):
+        return float(f"{value:.6g}")
+    if isinstance(value, dict):
+        return {k: _rounded(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_rounded(v) for v in value]
+    return value
+
+
 def plant_fingerprint(plant) -> str:
     """A short hash of what the network was trained against: URDF bytes, learned joints and
-    limits, the rig's camera parameters and the workspace box."""
+    limits, the rig's camera parameters and the workspace box (any dtype)."""
     h = hashlib.sha256()
     h.update(Path(plant.robot.urdf_path).read_bytes())
-    h.update(json.dumps({"joints": plant.robot.learned_names, "end": plant.robot.end_link,
-                         "lower": [round(v, 9) for v in plant.lower.tolist()],
-                         "upper": [round(v, 9) for v in plant.upper.tolist()],
-                         "rig": plant.rig.to_config(),
-                         "box": [plant.box_lo.tolist(), plant.box_hi.tolist()]},
-                        sort_keys=True, default=float).encode())
+    h.update(json.dumps(_rounded({"joints": plant.robot.learned_names, "end": plant.robot.end_link,
+                                  "lower": plant.lower.tolist(), "upper": plant.upper.tolist(),
+                                  "rig": plant.rig.to_config(),
+                                  "box": [plant.box_lo.tolist(), plant.box_hi.tolist()]}),
+                        sort_keys=True).encode())
     return h.hexdigest()[:16]
 
 

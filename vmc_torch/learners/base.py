@@ -109,7 +109,7 @@ class Learner:
     def update_weights(self, u: torch.Tensor, h: torch.Tensor, eta_w) -> None:
         """Eq. (13): w_gamma <- w_gamma + eta_w h_gamma (u_t - w_gamma).  u [S, 4], h [S, L]."""
         w = self.state["w"]
-        self.state["w"] = w + eta_w * h.unsqueeze(-1) * (u.unsqueeze(1) - w)
+        self.state["w"] = torch.lerp(w, u.unsqueeze(1).expand_as(w), eta_w * h.unsqueeze(-1))
 
     def gather_neuron(self, key: str, mu: torch.Tensor) -> torch.Tensor:
         """state[key][s, mu[s, ...]]: mu [S, ...] -> [S, ..., *rest]."""

@@ -45,10 +45,16 @@ class KSOM(Learner):
         """Neighbourhood averages for h [S, T, L]: (sum h (theta - A w) / s [S, T, 6], sum h A / s [S, T, 6, 4])."""
         theta, A, w = self.state["theta"], self.state["A"], self.state["w"]
         S, L, n = theta.shape
+        T = h.shape[1]
         s = h.sum(-1, keepdim=True)  # [S, T, 1]
-        offset = theta - (A @ w.unsqueeze(-1)).squeeze(-1)  # theta_gamma - A_gamma w_gamma, [S, L, 6]
-        b = torch.bmm(h, offset) / s  # [S, T, 6]
-        A_bar = (torch.bmm(h, A.reshape(S, L, n * 4)) / s).reshape(*h.shape[:2], n, 4)  # [S, T, 6, 4]
+        if T <= 4:  # training: sum_l h_l A_l w_l as one bmm over (l), not S*L tiny matmuls
+            hw = (h.unsqueeze(-1) * w.unsqueeze(1)).permute(0, 2, 1, 3).reshape(S, L, T * 4)
+            M = torch.bmm(A.reshape(S, L, n * 4).transpose(1, 2), hw).view(S, n, 4, T, 4)
+            hAw = M.diagonal(dim1=2, dim2=4).sum(-1).transpose(1, 2)  # [S, T, 6]
+        else:
+            hAw = torch.bmm(h, (A @ w.unsqueeze(-1)).squeeze(-1))
+        b = (torch.bmm(h, theta) - hAw) / s  # [S, T, 6]
+        A_bar = (torch.bmm(h, A.reshape(S, L, n * 4)) / s).reshape(S, T, n, 4)  # [S, T, 6, 4]
         return b, A_bar
 
     def step(self, t, u_t, theta_t, plant: UnitPlant, **streams) -> Dict[str, torch.Tensor]:
@@ -65,20 +71,19 @@ class KSOM(Learner):
         v1, x1 = plant.observe(theta1)
         dv = v1 - v0  # Eq. (9)
         dtheta_out = theta1 - theta0  # Eq. (10)
-        s = h.sum(-1, keepdim=True)  # [S, 1]
-        hs = (h / s).unsqueeze(-1)  # h_gamma / s, [S, L, 1]
-        # Eq. (11): the bracket is the same vector for every gamma
-        e_theta = theta0 - (b + mv(A_bar, v0))  # [S, 6]
-        d_theta = hs * e_theta.unsqueeze(1)  # [S, L, 6]
-        # Eq. (12), guarded where ||dv||^2 is tiny
+        hs = (h / h.sum(-1, keepdim=True)).unsqueeze(-1)  # h_gamma / s, [S, L, 1]
+        # Eq. (11): Delta theta_gamma = (h_gamma / s) e_theta, the bracket e_theta [S, 6] being the
+        # same vector for every gamma
+        e_theta = theta0 - (b + mv(A_bar, v0))
+        # Eq. (12): Delta A_gamma = (h_gamma / s) e_A dv^T / ||dv||^2, guarded where ||dv||^2 is tiny
         dv2 = dv.square().sum(-1)  # [S]
         gain = torch.where(dv2 > EPS_DV2, 1.0 / dv2.clamp_min(EPS_DV2), torch.zeros_like(dv2))
         e_A = dtheta_out - mv(A_bar, dv)  # [S, 6]
-        d_A = (hs * gain.view(-1, 1, 1)).unsqueeze(-1) * (e_A.unsqueeze(-1) * dv.unsqueeze(-2)).unsqueeze(1)
-        # Eqs. (13)-(15), all from the parameters before this step
+        outer = (e_A.unsqueeze(-1) * dv.unsqueeze(-2)).unsqueeze(1)  # [S, 1, 6, 4]
+        # Eqs. (13)-(15), all from the parameters before this step (one fused op per tensor)
         self.update_weights(u_t, h, lr["eta_w"])
-        self.state["theta"] = self.state["theta"] + lr["eta_t"] * d_theta
-        self.state["A"] = self.state["A"] + lr["eta_a"] * d_A
+        self.state["theta"] = torch.addcmul(self.state["theta"], lr["eta_t"] * hs, e_theta.unsqueeze(1))
+        self.state["A"] = torch.addcmul(self.state["A"], (lr["eta_a"] * hs * gain.view(-1, 1, 1)).unsqueeze(-1), outer)
         return {"v1": v1, "x1": x1, "moves": torch.full_like(dv2, 2.0)}  # robot moves: coarse + fine
 
     @torch.no_grad()
