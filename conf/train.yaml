@@ -4,7 +4,7 @@ defaults:
   - robot: powercube
   - camera: default
   - plant: default
-  - model: sc_paper
+  - model: sc
   - _self_
 
 n_seeds: 1

@@ -13,7 +13,8 @@ from omegaconf import OmegaConf
 from vmc_torch.errors import ConfigError
 from vmc_torch.lattice import Lattice, Schedules
 from vmc_torch.learners import RedundantSOM, UnitPlant
-from vmc_torch.learners.base import free_step, step_into_limits
+from vmc_torch.criteria import choose
+from vmc_torch.learners.base import broyden_update, free_step, step_into_limits
 from vmc_torch.plant import Plant
 from vmc_torch.train import build_learner, seed_generators
 
@@ -45,6 +46,10 @@ def _sc_cfg(**over):
     cfg = OmegaConf.load(SC_YAML)
     cfg.lattice = [3, 3, 3]
     cfg.sigma = [2.0, 0.5]
+    # the test-time refinements are tested on their own below; elsewhere they are off so each
+    # mechanism is checked against its hand-worked reference
+    cfg.max_cond_ratio = 0.0
+    cfg.broyden = False
     for k, v in over.items():
         cfg[k] = v
     return cfg
@@ -310,7 +315,8 @@ def test_explore_streams_per_seed(plant):
     assert torch.equal(st[2], alone[0])  # seed 2's stream does not depend on the seeds before it
     assert not torch.equal(st[0], st[1])
     big = lr.draw_streams(20000, torch.Generator().manual_seed(0))["explore"]
-    assert float(big.std()) == pytest.approx(0.02, rel=0.03)  # std = model.explore (normalised)
+    assert float(big.std()) == pytest.approx(lr.explore, rel=0.03)  # std = model.explore (normalised)
+    assert lr.explore == OmegaConf.load(SC_YAML).explore
 
 
 def test_batched_seeds_equal_separate_runs(seed_runs):
@@ -434,12 +440,12 @@ def test_candidates_limit_aware_masks_and_scales():
     torch.testing.assert_close(th0[0], torch.tensor([1.0, 0.0, 0.15, 0, 0, 0], dtype=F64), rtol=0, atol=1e-12)
     # lazy arm from slot 0's centre: slot 0 would be the nearest, but it is masked -> slot 1 (0.95 vs 1.12)
     tc = lr.state["theta"][0, 3, 0].view(1, 1, 6)
-    theta0, _ = lr.query(U_HAND, "la", tc)
+    theta0 = lr.query(U_HAND, "la", tc)[0]
     torch.testing.assert_close(theta0[0, 0], th0[1], rtol=0, atol=0)
     # with the limit check off, the same hand bank yields slot 0 unmasked and outside
     c_off, _ = _hand_sc(min_moves=0, limit_aware=False).candidates(U_HAND)
     assert c_off.mask[0, 0].tolist() == [True, True, True, False] and float(c_off.theta0.abs().max()) > 1.1
-    theta0_off, _ = _hand_sc(min_moves=0, limit_aware=False).query(U_HAND, "la", tc)
+    theta0_off = _hand_sc(min_moves=0, limit_aware=False).query(U_HAND, "la", tc)[0]
     assert float(theta0_off[0, 0, 0]) == pytest.approx(1.2, abs=1e-12)
 
 
@@ -503,7 +509,7 @@ def _backtrack_reference(lr, up, u, res, bt):
     from the reach's own theta_{k-1}, v_{k-1}: -> (theta [k, T, 6], v [k, T, 4], moves [T], halvings [k, T],
     frozen [T]).  frozen: some scaled step was < 1e-9 (a joint on its limit, pushed outward: alpha ~ 0);
     there "worse" compares two equal errors up to rounding, so the halving count is a coin toss."""
-    _, A = lr.query(u, "ma", None)
+    A = lr.query(u, "ma", None)[1]
     K, T = res.theta.shape[0] - 1, u.shape[1]
     theta = torch.empty(K, T, 6, dtype=F64)
     v = torch.empty(K, T, 4, dtype=F64)
@@ -590,3 +596,39 @@ def test_bad_values_raise_config_error(option, value):
         build_learner(_sc_cfg(**{option: value}), 1, 10, 6, "cpu", F64)
     with pytest.raises(ConfigError, match=f"model.{option}"):
         RedundantSOM(Lattice((2, 2, 2)), 1, Schedules(SCHED, 10), dtype=F64, **{option: value})
+
+
+# ------------------------------------------------------------------------------------ 9. test-time refinements
+def test_broyden_update_is_the_secant_rank_one_step():
+    g = torch.Generator().manual_seed(3)
+    A = torch.randn(6, 4, generator=g, dtype=F64)
+    dtheta = torch.randn(6, generator=g, dtype=F64)
+    dv = torch.randn(4, generator=g, dtype=F64)
+    A1 = broyden_update(A, dtheta, dv)
+    torch.testing.assert_close(A1 @ dv, dtheta, rtol=0, atol=1e-12)  # the secant condition
+    w = torch.randn(4, generator=g, dtype=F64)
+    w = w - (w @ dv) / (dv @ dv) * dv  # a direction orthogonal to dv is left alone
+    torch.testing.assert_close(A1 @ w, A @ w, rtol=0, atol=1e-12)
+    assert torch.equal(broyden_update(A, dtheta, torch.zeros(4, dtype=F64)), A)  # no move: no change
+
+
+def test_broyden_and_cond_filter_in_reach(plant, trained):
+    lr, u = trained
+    up = UnitPlant(plant, limiter=True)
+    lr.limit_aware, lr.backtracks = True, 3
+    err = {}
+    for flag in (False, True):
+        lr.broyden = flag
+        res = lr.reach(u, up, "ma", None, fine_steps=4)
+        err[flag] = _image_err(res, u)[:, 0]
+        assert not bool(res.outside.any())
+    lr.broyden = False
+    torch.testing.assert_close(err[True][0], err[False][0], rtol=0, atol=1e-12)  # the coarse move is the same
+    assert float(err[True][-1].mean()) < float(err[False][-1].mean())  # later steps learn from the earlier ones
+    # max_cond_ratio: the chosen sub-cluster's cond is within the ratio of the neuron's best
+    lr.max_cond_ratio = 2.0
+    c, _ = lr.candidates(u, None)
+    best = torch.where(c.mask, c.cond, torch.full_like(c.cond, float("inf"))).amin(-1)
+    chosen = torch.gather(c.cond, 2, choose(c, "ma").unsqueeze(-1)).squeeze(-1)
+    assert bool((chosen <= 2.0 * best + 1e-9).all())
+    lr.max_cond_ratio = 0.0

@@ -26,7 +26,7 @@ def run(module: str, args, cwd: Path):
 def test_compose_defaults_match_the_paper_protocol():
     with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
         cfg = compose(config_name="train")
-        assert cfg.model.name == "sc_paper" and list(cfg.model.lattice) == [7, 7, 7]
+        assert cfg.model.name == "sc" and list(cfg.model.lattice) == [7, 7, 7]
         assert cfg.data.n_train == 50_000 and cfg.eval.n_test == 20_000  # §5.2, §5.3.1
         assert cfg.model.K == 1.0 and cfg.n_seeds == 1 and cfg.seed == 0
         ksom = compose(config_name="train", overrides=["model=ksom", "n_seeds=20"])
@@ -44,7 +44,7 @@ def tiny_run(tmp_path_factory):
 def test_train_writes_checkpoint_results_and_tensorboard(tiny_run):
     out, proc = tiny_run
     r = json.loads((out / "results.json").read_text())
-    assert r["model"] == "sc_paper" and r["n_seeds"] == 2 and r["n_train"] == 400
+    assert r["model"] == "sc" and r["n_seeds"] == 2 and r["n_train"] == 400
     assert r["train_seconds"] > 0 and set(r["subclusters"]) >= {"min", "median", "max"}
     iso = r["tasks"]["isolated"]
     assert set(iso) == {"la", "ma", "mc"}

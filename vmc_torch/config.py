@@ -73,6 +73,8 @@ class ModelConf:
     min_moves: int = 50  # test time: sub-clusters whose A has seen fewer moves do not compete
     backtracks: int = 3  # test time: halvings of a fine step that made the image error worse
     limit_aware: bool = True  # keep every output inside the joint limits by scaling steps
+    broyden: bool = True  # test time: each reach refines its own copy of A from its moves (secant)
+    max_cond_ratio: float = 2.0  # test time: only A with cond <= ratio x the neuron's best compete (0: off)
 
 
 @dataclass

@@ -13,10 +13,11 @@ from pathlib import Path
 
 import torch
 from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
 from . import checkpoint
 from .cli import entry_point, resolve_device, resolve_dtype
-from .config import validate_evaluate_app
+from .config import TrainApp, validate_evaluate_app
 from .errors import CheckpointError
 from .learners import UnitPlant
 from .metrics import criterion_report, reach_errors
@@ -31,10 +32,11 @@ TRAJECTORIES = {"line": lambda cfg, plant: line_points(cfg.task.n_points or 600)
 def load_learner(path: str, device, dtype):
     tensors, meta = checkpoint.load(path)
     try:
-        train_cfg = OmegaConf.create(meta["config"])
+        # onto the schema, so a checkpoint from before a new option gets that option's default
+        train_cfg = OmegaConf.merge(OmegaConf.structured(TrainApp), meta["config"])
         plant = build_plant(train_cfg, device, dtype)
         learner = build_learner(train_cfg.model, meta["n_seeds"], train_cfg.data.n_train, plant.n_joints, device, dtype)
-    except (KeyError, TypeError, ValueError) as err:
+    except (KeyError, TypeError, ValueError, OmegaConfBaseException) as err:
         if isinstance(err, CheckpointError) or type(err).__module__.startswith("vmc_torch"):
             raise
         raise CheckpointError(f"checkpoint {path!r} has a config this version cannot read ({err})") from None

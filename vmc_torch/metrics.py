@@ -28,8 +28,17 @@ def reach_errors(result, x_target: torch.Tensor, u_target_px: torch.Tensor, u_ha
         "pixel": ((result.v + 1) * u_half - u_target_px).norm(dim=-1),
         "angle_norm": result.theta.norm(dim=-1),
         "outside": result.outside,
+        "theta_final": result.theta[-1],  # [S, T, 6] normalised: the configuration each reach ends in
         "moves": result.moves if result.moves is not None else torch.zeros_like(result.outside[0], dtype=result.x.dtype),
     }
+
+
+def criteria_distance(errors: Dict[str, Dict[str, torch.Tensor]]) -> Dict[str, float]:
+    """Mean joint-space distance (normalised units) between the final configurations the criteria
+    chose for the same targets: {"la-ma": ..., ...}.  Non-zero distances = redundancy kept."""
+    names = sorted(errors)
+    return {f"{a}-{b}": float((errors[a]["theta_final"] - errors[b]["theta_final"]).norm(dim=-1).mean())
+            for i, a in enumerate(names) for b in names[i + 1:]}
 
 
 def criterion_report(errors: Dict[str, torch.Tensor], report_step: int) -> Dict:

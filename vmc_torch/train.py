@@ -19,7 +19,7 @@ from .cli import entry_point, resolve_device, resolve_dtype
 from .config import validate_train_app
 from .lattice import Lattice, Schedules
 from .learners import UnitPlant, get_learner
-from .metrics import criterion_report
+from .metrics import criteria_distance, criterion_report
 from .plant import Plant
 from .tasks import isolated_targets, run_isolated
 
@@ -40,7 +40,8 @@ def build_learner(model_cfg, n_seeds: int, n_train: int, n_joints: int, device, 
         kwargs.update(K=m.K, sigma_sub=m.sigma_sub, capacity=m.capacity, a_init=m.a_init)
     if m.name == "sc":
         kwargs.update(anchor=m.anchor, jacobian=m.jacobian, forget=m.forget, ridge=m.ridge, explore=m.explore,
-                      min_moves=m.min_moves, backtracks=m.backtracks, limit_aware=m.limit_aware)
+                      min_moves=m.min_moves, backtracks=m.backtracks, limit_aware=m.limit_aware,
+                      max_cond_ratio=m.max_cond_ratio, broyden=m.broyden)
     return cls(lattice, n_seeds, schedules, **kwargs)
 
 
@@ -142,6 +143,7 @@ def main(cfg) -> None:
                                   "dead_neurons": float((counts == 0).to(torch.float64).mean())}
     if cfg.model.name == "ksom":
         results["criteria_note"] = "the standard SOM keeps one answer per target: every criterion gives the same"
+    results["criteria_joint_distance"] = criteria_distance(errors)  # normalised joint units
     results["tasks"] = {"isolated": report}
     (run_dir / "results.json").write_text(json.dumps(results, indent=2))
     logger.final(learner, report, errors, plant, results)

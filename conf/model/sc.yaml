@@ -6,7 +6,7 @@ schedule: exponential
 eta_w: [1.0, 0.1]
 eta_t: [0.5, 0.5]
 eta_a: [0.9, 0.9]
-sigma: [3.0, 1.5]
+sigma: [3.0, 0.3]     # sc_paper keeps Table III's 1.5: a wide final neighbourhood contracts w (README)
 limiter: true
 a_init_scale: 0.1
 K: 1.0
@@ -15,9 +15,11 @@ capacity: 48
 a_init: nearest
 anchor: true
 jacobian: rls
-forget: 0.95
+forget: 0.9
 ridge: 1.0e-4
-explore: 0.02
+explore: 0.05
 min_moves: 50
 backtracks: 3
 limit_aware: true
+max_cond_ratio: 2.0
+broyden: true

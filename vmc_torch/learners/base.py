@@ -65,6 +65,7 @@ class Learner:
     name = "base"
     limit_aware = False  # scale fine steps to stay inside the limits (sc)
     backtracks = 0  # halvings of a fine step that made the image error worse (sc)
+    broyden = False  # update the reach's own copy of A from each fine move it makes (sc)
 
     def __init__(self, lattice: Lattice, n_seeds: int, schedules: Schedules, n_joints: int = 6,
                  device="cpu", dtype=torch.float32):
@@ -193,14 +194,19 @@ class Learner:
 
         u [S, T, 4] unit targets; theta_current [S, T, 6] unit (lazy arm).  Commands pass the
         plant's limiter; `outside` records where the network asked for more than the limits.
-        `query(u, criterion, theta_current) -> (theta0, A)` replaces `self.query` (e.g. Eqs. 32-33).
+        `query(u, criterion, theta_current) -> (theta0, A[, (theta_anchor, v_anchor)])` replaces
+        `self.query` (e.g. Eqs. 32-33); the anchor, where given, is where A was linearised.
         """
         if fine_steps < 0:
             raise ConfigError(f"fine_steps must be >= 0, got {fine_steps}")
-        theta0, A = (query or self.query)(u, criterion, theta_current)
+        answer = (query or self.query)(u, criterion, theta_current)
+        theta0, A = answer[:2]
         thetas, vs, xs, outs = [], [], [], []
         theta, outside = plant.command(theta0)
         v, x = plant.observe(theta)
+        if self.broyden and len(answer) > 2:  # the coarse move from the anchor (theta^j, v^j) teaches A too
+            theta_anchor, v_anchor = answer[2]
+            A = broyden_update(A, theta - theta_anchor, v - v_anchor)
         moves = torch.ones(theta.shape[:-1], device=theta.device, dtype=theta.dtype)
         for k in range(fine_steps + 1):
             if k > 0:
@@ -210,6 +216,7 @@ class Learner:
                     step = step * step_into_limits(theta, step).unsqueeze(-1)
                 new, outside = plant.command(theta + step)
                 v_new, x_new = plant.observe(new)
+                tried, v_tried = new, v_new  # the last move tried: what Broyden learns from
                 if self.backtracks:
                     # a fine step that made the image error worse is halved (fixed count, masked: a
                     # real arm moves only where `worse`); one still worse after the last halving is
@@ -220,6 +227,7 @@ class Learner:
                         moves = moves + worse
                         pick = worse.unsqueeze(-1)
                         if b == self.backtracks:
+                            tried, v_tried = new, v_new
                             new, v_new, x_new = torch.where(pick, theta, new), torch.where(pick, v, v_new), torch.where(pick, x, x_new)
                             outside = outside & ~worse
                             break
@@ -228,6 +236,8 @@ class Learner:
                         v_half, x_half = plant.observe(half)
                         new, v_new, x_new = torch.where(pick, half, new), torch.where(pick, v_half, v_new), torch.where(pick, x_half, x_new)
                         outside = torch.where(worse, half_out, outside)
+                if self.broyden:  # learn from the move just tried, kept or undone (Broyden's secant update)
+                    A = broyden_update(A, tried - theta, v_tried - v)
                 theta, v, x = new, v_new, x_new
                 moves = moves + 1
             thetas.append(theta)
@@ -235,6 +245,15 @@ class Learner:
             xs.append(x)
             outs.append(outside)
         return ReachResult(torch.stack(thetas), torch.stack(vs), torch.stack(xs), torch.stack(outs), moves)
+
+
+def broyden_update(A: torch.Tensor, dtheta: torch.Tensor, dv: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
+    """Broyden's secant update of an inverse Jacobian from one move: A + (dtheta - A dv) dv^T / ||dv||^2
+    (the rank-one step of Eq. (26) with rate 1), skipped where ||dv||^2 <= eps.  A [..., 6, 4]."""
+    dv2 = dv.square().sum(-1)
+    gain = torch.where(dv2 > eps, 1.0 / dv2.clamp_min(eps), torch.zeros_like(dv2))
+    err = dtheta - (A @ dv.unsqueeze(-1)).squeeze(-1)
+    return A + (gain.unsqueeze(-1) * err).unsqueeze(-1) * dv.unsqueeze(-2)
 
 
 def free_step(theta: torch.Tensor, step: torch.Tensor, tol: float = 1e-9) -> torch.Tensor:

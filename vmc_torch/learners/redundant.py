@@ -12,8 +12,13 @@ departs from; the learner only commands the arm and looks (no model Jacobian, no
   move, so every image direction is excited (drawn per seed before training).
 - min_moves (§4.4): at test time only sub-clusters whose Jacobian has seen that many moves compete
   (all compete where none has).
+- max_cond_ratio (§4.4): only sub-clusters whose A has cond(A) within this factor of the winner's
+  best compete (the tail of LA / MA came from ill-conditioned Jacobians); 0 turns it off.
 - backtracks (Eq. 28): a test fine step that made the image error worse is halved, up to n times,
   and undone if it is still worse (the arm goes back), so the image error never grows.
+- broyden (Eq. 28): each reach refines its own copy of the chosen A from the moves it makes (the
+  coarse move from the anchor, then every fine move) by Broyden's secant update, so repeated fine
+  steps converge instead of stalling where A was never excited; the network is not changed.
 - limit_aware (§4.4): candidates whose coarse output leaves the limits are dropped when another
   is inside; components that push a joint already on its limit outward are dropped, and what is
   left of every coarse offset and fine step is scaled (direction kept) to stay inside, so no
@@ -25,7 +30,7 @@ from typing import Dict, List
 
 import torch
 
-from ..criteria import Candidates
+from ..criteria import Candidates, choose
 from ..errors import ConfigError
 from .base import UnitPlant, free_step, step_into_limits
 from .subcluster import EPS_DV2, SubclusterSOM, _mv
@@ -42,7 +47,7 @@ class RedundantSOM(SubclusterSOM):
 
     def __init__(self, *args, anchor: bool = True, jacobian: str = "rls", forget: float = 0.95,
                  ridge: float = 1e-4, explore: float = 0.02, min_moves: int = 50, backtracks: int = 3,
-                 limit_aware: bool = True, **kwargs):
+                 limit_aware: bool = True, max_cond_ratio: float = 0.0, broyden: bool = True, **kwargs):
         super().__init__(*args, **kwargs)
         if jacobian not in JACOBIAN_RULES:
             raise ConfigError(f"model.jacobian {jacobian!r} not supported. Available: {', '.join(JACOBIAN_RULES)}")
@@ -57,6 +62,10 @@ class RedundantSOM(SubclusterSOM):
         self.anchor, self.jacobian, self.forget, self.ridge = bool(anchor), jacobian, float(forget), float(ridge)
         self.explore, self.min_moves, self.backtracks = float(explore), int(min_moves), int(backtracks)
         self.limit_aware = bool(limit_aware)
+        if max_cond_ratio < 0 or (0 < max_cond_ratio < 1):
+            raise ConfigError(f"model.max_cond_ratio must be 0 (off) or >= 1, got {max_cond_ratio}")
+        self.max_cond_ratio = float(max_cond_ratio)
+        self.broyden = bool(broyden)
 
     def state_shapes(self):
         S, L, n = self.n_seeds, self.lattice.size, self.n_joints
@@ -133,6 +142,14 @@ class RedundantSOM(SubclusterSOM):
         bank["moves"] = bank["moves"] + live * len(pairs)
 
     # ------------------------------------------------------------------ solving
+    def query(self, u: torch.Tensor, criterion="la", theta_current=None):
+        """Eq. (27) around the anchor: (theta0, A, (theta^beta, v^beta)) — the anchor lets the reach
+        learn from its coarse move (broyden)."""
+        c, mu = self.candidates(u, theta_current)
+        beta = choose(c, criterion)
+        v_anchor = self.pick(self.state["v"][self.seeds.view(-1, 1), mu], beta)
+        return self.pick(c.theta0, beta), self.pick(c.A, beta), (self.pick(c.theta_centre, beta), v_anchor)
+
     def candidates(self, u: torch.Tensor, theta_current=None):
         c, mu = super().candidates(u, theta_current)
         idx = self.seeds.view(-1, 1)
@@ -140,6 +157,9 @@ class RedundantSOM(SubclusterSOM):
         if self.min_moves > 0:  # only sub-clusters whose Jacobian has seen enough moves compete
             trained = mask & (self.state["moves"][idx, mu] >= self.min_moves)
             mask = torch.where(trained.any(-1, keepdim=True), trained, mask)
+        if self.max_cond_ratio > 0:  # only well-conditioned Jacobians compete: cond <= ratio x the best
+            best = torch.where(mask, c.cond, torch.full_like(c.cond, float("inf"))).amin(-1, keepdim=True)
+            mask = mask & (c.cond <= self.max_cond_ratio * best)
         offset = c.theta0 - c.theta_centre
         if self.anchor:  # Eq. (23) around the anchor v^j instead of w_mu
             offset = _mv(c.A, u.unsqueeze(-2) - self.state["v"][idx, mu])

@@ -205,11 +205,15 @@ class SubclusterSOM(Learner):
 
     def query(self, u: torch.Tensor, criterion: Criterion = "la", theta_current: Optional[torch.Tensor] = None):
         """Eq. (27): the chosen sub-cluster beta's coarse output and its A (for Eq. (28))."""
-        c, _ = self.candidates(u, theta_current)
+        c, mu = self.candidates(u, theta_current)
         beta = choose(c, criterion)  # [S, T]
-        pick = lambda x: torch.gather(x, 2, beta.view(*beta.shape, 1, *([1] * (x.dim() - 3))).expand(
-            *beta.shape, 1, *x.shape[3:])).squeeze(2)
-        return pick(c.theta0), pick(c.A)
+        return self.pick(c.theta0, beta), self.pick(c.A, beta)
+
+    @staticmethod
+    def pick(x: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
+        """x [S, T, C, ...] at the chosen slots beta [S, T] -> [S, T, ...]."""
+        index = beta.view(*beta.shape, 1, *([1] * (x.dim() - 3))).expand(*beta.shape, 1, *x.shape[3:])
+        return torch.gather(x, 2, index).squeeze(2)
 
     def query_neighbourhood(self, u: torch.Tensor, criterion: Criterion = "la",
                             theta_current: Optional[torch.Tensor] = None, sigma: float = 1.0, radius: int = 1):
