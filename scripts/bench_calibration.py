@@ -85,7 +85,7 @@ def main() -> None:
 
     plant = Plant.default(dtype=torch.float64)
     cams = list(plant.rig.cameras)
-    print(f"# Tsai calibration vs number of points\n")
+    print("# Tsai calibration vs number of points\n")
     print(f"default plant rig ({', '.join(c.name for c in cams)}), noise {noise.std_px} px Gaussian"
           f"{' + whole-pixel rounding' if noise.round_px else ''}, {args.trials} trials x "
           f"{len(cams)} cameras per N, {args.n_check} held-out points; {cv_note}\n")

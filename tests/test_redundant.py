@@ -24,14 +24,6 @@ SC_YAML = Path(__file__).resolve().parents[1] / "conf" / "model" / "sc.yaml"
 
 
 # ------------------------------------------------------------------------------------ fixtures
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.fixture(scope="module")
 def plant():
     return Plant.default(device="cpu", dtype=F64)

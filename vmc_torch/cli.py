@@ -51,3 +51,15 @@ def resolve_dtype(name: str) -> torch.dtype:
     if name not in DTYPES:
         raise ConfigError(f"dtype must be one of {sorted(DTYPES)}, got {name!r}")
     return DTYPES[name]
+
+
+def start_run(cfg):
+    """What every entry point does first: -> (device, dtype, run directory).  Sets the torch CPU
+    threads (the hot loops' tensors are small: extra threads only contend)."""
+    from pathlib import Path
+
+    from hydra.core.hydra_config import HydraConfig
+
+    device, dtype = resolve_device(cfg.device), resolve_dtype(cfg.dtype)
+    torch.set_num_threads(cfg.threads)
+    return device, dtype, Path(HydraConfig.get().runtime.output_dir)

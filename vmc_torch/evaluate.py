@@ -16,7 +16,7 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from . import checkpoint
-from .cli import entry_point, resolve_device, resolve_dtype
+from .cli import entry_point, start_run
 from .config import TrainApp, validate_evaluate_app
 from .errors import CheckpointError
 from .learners import UnitPlant
@@ -86,12 +86,8 @@ def write_trajectory(path: Path, points, errors, theta, plant, seeds) -> None:
 
 @entry_point("evaluate")
 def main(cfg) -> None:
-    from hydra.core.hydra_config import HydraConfig
-
     validate_evaluate_app(cfg)
-    device, dtype = resolve_device(cfg.device), resolve_dtype(cfg.dtype)
-    torch.set_num_threads(cfg.threads)
-    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    device, dtype, run_dir = start_run(cfg)
     learner, plant, train_cfg, meta = load_learner(cfg.checkpoint, device, dtype)
     limiter = train_cfg.model.limiter if cfg.limiter is None else cfg.limiter
     uplant = UnitPlant(plant, limiter=limiter, generator=torch.Generator(device=device).manual_seed(cfg.seed))

@@ -15,7 +15,7 @@ import torch
 from omegaconf import OmegaConf
 
 from . import checkpoint
-from .cli import entry_point, resolve_device, resolve_dtype
+from .cli import entry_point, start_run
 from .config import validate_train_app
 from .lattice import Lattice, Schedules
 from .learners import UnitPlant, get_learner
@@ -80,12 +80,8 @@ def print_table(report: Dict, run_dir: Path, task: str = "isolated", tensorboard
 
 @entry_point("train")
 def main(cfg) -> None:
-    from hydra.core.hydra_config import HydraConfig
-
     validate_train_app(cfg)
-    device, dtype = resolve_device(cfg.device), resolve_dtype(cfg.dtype)
-    torch.set_num_threads(cfg.threads)
-    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    device, dtype, run_dir = start_run(cfg)
     plant = build_plant(cfg, device, dtype)
     seeds = [cfg.seed + k for k in range(cfg.n_seeds)]
 

@@ -33,7 +33,7 @@ import torch
 from ..criteria import Candidates, choose
 from ..errors import ConfigError
 from .base import UnitPlant, free_step, step_into_limits
-from .subcluster import EPS_DV2, SubclusterSOM, _mv
+from .subcluster import SubclusterSOM, _mv
 
 JACOBIAN_RULES = ("rls", "eq26")
 

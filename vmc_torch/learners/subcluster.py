@@ -103,8 +103,7 @@ class SubclusterSOM(Learner):
     def step(self, t, u_t, theta_t, plant: UnitPlant, **streams) -> Dict[str, torch.Tensor]:
         """One sample (u_t [S, 4], theta_t [S, 6], unit) per seed."""
         lr = self.schedules.values(t)
-        S, C = self.n_seeds, self.capacity
-        slot = torch.arange(C, device=self.device)  # [C]
+        slot = torch.arange(self.capacity, device=self.device)  # [C]
         # step 3: clustering in the input space, Eqs. (6) and (13)
         mu = self.winner(u_t.unsqueeze(1))[:, 0]  # [S]
         self.update_weights(u_t, self.lattice.neighbourhood(mu, lr["sigma"]), lr["eta_w"])
