@@ -14,7 +14,7 @@ from hydra import compose, initialize_config_dir
 from vmc_torch import checkpoint, config  # noqa: F401  (config registers the schemas)
 from vmc_torch.paths import conf_dir
 
-TINY = ["data.n_train=400", "eval.n_test=300", "eval.fine_steps=2", "model.lattice=[3,3,3]",
+TINY = ["data.n_train=400", "eval.n_test=300", "eval.chunk=256", "eval.fine_steps=2", "model.lattice=[3,3,3]",
         "log.every=100", "log.figures=false", "log.progress=false"]
 
 

@@ -20,7 +20,7 @@ from .cli import entry_point, start_run
 from .config import TrainApp, validate_evaluate_app
 from .errors import CheckpointError
 from .learners import UnitPlant
-from .metrics import criterion_report, reach_errors
+from .metrics import concat_targets, criterion_report, reach_errors
 from .tasks import csv_points, ellipse_points, isolated_targets, line_points, run_isolated
 from .train import build_learner, build_plant, print_table
 
@@ -68,7 +68,7 @@ def track(learner, uplant, points, criterion, fine_steps: int, online: bool, nei
         parts.append(reach_errors(result, x[p:p + 1], u_px[p:p + 1], norm.u_half))
         theta_c = result.theta[-1]
         finals.append(theta_c)
-    errors = {k: torch.cat([e[k] for e in parts], dim=-1) for k in parts[0]}
+    errors = concat_targets(parts)
     return errors, norm.theta_from_unit(torch.cat(finals, dim=1))
 
 

@@ -33,6 +33,15 @@ def reach_errors(result, x_target: torch.Tensor, u_target_px: torch.Tensor, u_ha
     }
 
 
+# where the targets are in each reach_errors tensor: [k+1, S, T] per step, [S, T, ...] per target
+TARGET_DIM = {"cartesian_mm": 2, "pixel": 2, "angle_norm": 2, "outside": 2, "moves": 1, "theta_final": 1}
+
+
+def concat_targets(parts):
+    """Join reach_errors dicts of consecutive target chunks along their target axis."""
+    return {k: torch.cat([p[k] for p in parts], dim=TARGET_DIM[k]) for k in parts[0]}
+
+
 def criteria_distance(errors: Dict[str, Dict[str, torch.Tensor]]) -> Dict[str, float]:
     """Mean joint-space distance (normalised units) between the final configurations the criteria
     chose for the same targets: {"la-ma": ..., ...}.  Non-zero distances = redundancy kept."""

@@ -10,7 +10,7 @@ import torch
 
 from .criteria import Criterion
 from .errors import DataError
-from .metrics import reach_errors
+from .metrics import concat_targets, reach_errors
 
 
 def isolated_targets(plant, n: int, generator: torch.Generator) -> Dict[str, torch.Tensor]:
@@ -88,5 +88,5 @@ def run_isolated(learner, uplant, targets: Dict[str, torch.Tensor], criteria: It
             result = learner.reach(u, uplant, crit, tc, fine_steps)
             parts.append(reach_errors(result, x, u_px, u_half))
         key = crit if isinstance(crit, str) else getattr(crit, "__name__", "custom")
-        out[key] = {k: torch.cat([p[k] for p in parts], dim=-1) for k in parts[0]}
+        out[key] = concat_targets(parts)
     return out
