@@ -30,6 +30,7 @@ from omegaconf import OmegaConf
 
 from vmc_torch.calibration import calibrate, parameter_errors, reprojection_error
 from vmc_torch.camera import StereoRig
+from vmc_torch.criteria import choose
 from vmc_torch.evaluate import track
 from vmc_torch.imperfect import calibration_data, make_true_plant
 from vmc_torch.learners import UnitPlant
@@ -68,6 +69,11 @@ def parse(argv=None):
     p.add_argument("--noise-px", type=float, default=0.3)
     p.add_argument("--no-round", action="store_true", help="do not round measurements to whole pixels")
     p.add_argument("--dtype", default="float32", choices=("float32", "float64"))
+    p.add_argument("--modes", default="adapt,anchor",
+                   help="online-learning rules to compare: adapt (learner.adapt only, Eq. 26) and/or "
+                        "anchor (learner.adapt + this script's anchor shift, see shift_anchors)")
+    p.add_argument("--anchor-eta", type=float, default=0.5, help="anchor-shift rate")
+    p.add_argument("--anchor-sigma", type=float, default=1.5, help="anchor-shift lattice neighbourhood width")
     p.add_argument("--json", default=None, help="also write the numbers to this JSON file")
     p.add_argument("--report", default="REPORT.md", help="Markdown file (under --out) to write the section into")
     return p.parse_args(argv)
@@ -154,7 +160,8 @@ def evaluate(learner, uplant, targets, paths, args, seed_offset):
     out = {"coarse_px": float(err[0].mean()), "fine1_px": float(err[1].mean()),
            "fine1_px_median": float(err[1].median()), "fine1_clean_px": float(clean[1].mean()),
            "fine1_mm": float(mm[1].mean()), "final_px": float(err[-1].mean()),
-           "steps_1px_median": float(steps[reached].median()) if bool(reached.any()) else float("nan"),
+           # median with never-reached targets counted as never (inf: the median is inf if half never got there)
+           "steps_1px_median": float(torch.where(reached, steps, torch.full_like(steps, float("inf"))).median()),
            "steps_1px_mean": float(steps[reached].mean()) if bool(reached.any()) else float("nan"),
            "steps_1px_mean_capped": float(steps.mean()),
            "reach_1px_frac": float(reached.to(torch.float64).mean()),
@@ -170,8 +177,34 @@ def evaluate(learner, uplant, targets, paths, args, seed_offset):
 
 
 # ------------------------------------------------------------------------------------------ (d)
-def online(learner, uplant, true, n, args, state):
-    """n more trials of online learning: reach a random target (seen by the true cameras), adapt."""
+@torch.no_grad()
+def shift_anchors(learner, u, result, criterion, theta_current, eta=0.5, sigma=1.5, max_unit=0.2):
+    """Experimental online rule (not in the library): learn the sim-to-real bias of the anchors.
+
+    RedundantSOM's coarse move is theta0 = theta^j + A^j (u - v^j) around the anchor v^j, where
+    the *model* saw theta^j. On the true arm theta^j is seen at v^j + b (b: the model's error), so
+    the coarse move lands near u + b: the coarse error e = v0 - u measures b with no extra move.
+    Every live sub-cluster similar to the chosen one (||theta^j - theta^beta|| < K, §4.5) of the
+    winner and its lattice neighbours gets v^j += eta h e, h = exp(-||gamma - mu||^2 / sigma^2).
+    Skipped where ||e|| > max_unit (a coarse move that the limits cut short). u [S, T, 4] unit."""
+    c, mu = learner.candidates(u, theta_current)
+    beta = choose(c, criterion)  # [S, T]
+    idx = learner.seeds.view(-1, 1)
+    th_b = learner.state["theta"][idx, mu, beta]  # [S, T, 6]
+    e = result.v[0] - u  # [S, T, 4] unit
+    ok = e.norm(dim=-1) <= max_unit
+    th = learner.state["theta"]  # [S, L, C, 6]
+    live = torch.arange(th.shape[2], device=th.device) < learner.state["count"].unsqueeze(-1)  # [S, L, C]
+    for t in range(u.shape[1]):
+        h = torch.exp(-learner.lattice.dist2[mu[:, t]] / sigma ** 2)  # [S, L]
+        similar = (th - th_b[:, t, None, None, :]).norm(dim=-1) < learner.K
+        wgt = eta * h.unsqueeze(-1) * (live & similar) * ok[:, t, None, None]
+        learner.state["v"] = learner.state["v"] + wgt.unsqueeze(-1) * e[:, t, None, None, :]
+
+
+def online(learner, uplant, true, n, args, state, mode="adapt"):
+    """n more trials of online learning: reach a random target (seen by the true cameras), adapt
+    (and, mode "anchor", shift the anchors)."""
     norm = uplant.norm
     g = state.setdefault("g", torch.Generator().manual_seed(40_000 + args.seed))
     S = learner.n_seeds
@@ -183,12 +216,16 @@ def online(learner, uplant, true, n, args, state):
             tc = norm.theta_to_unit(true.sample_workspace(1, g)[0]).expand(S, 1, -1)
         uplant.generator = g
         r = learner.reach(u, uplant, args.criterion, tc, 1)
+        if mode == "anchor":  # before adapt: the same winner and choice the reach used
+            shift_anchors(learner, u, r, args.criterion, tc, args.anchor_eta, args.anchor_sigma)
         learner.adapt(u, r, uplant, args.criterion, tc)
         state["theta_c"] = r.theta[-1]  # lazy arm: the next trial starts where this one ended
 
 
 # ------------------------------------------------------------------------------------------ report
 def fmt(v, nd=1):
+    if isinstance(v, float) and math.isinf(v):
+        return "never"
     return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{nd}f}"
 
 
@@ -198,7 +235,7 @@ def verdict(v, target):
     return ("met, and half of it" if v <= target / 2 else "met") if v <= target else "not met"
 
 
-def report_md(args, cmd, true, calib, train_sec, rows, n_train_used, wall):
+def report_md(args, cmd, true, calib, train_sec, results, n_train_used, wall):
     imp = true.imperfection
     L = [BEGIN, "## Sim-to-real: offline on a calibrated model, online on the true arm (§5.2, §5.4)", "",
          "Command (from the repository root):", "", "```", cmd, "```", "",
@@ -239,36 +276,53 @@ def report_md(args, cmd, true, calib, train_sec, rows, n_train_used, wall):
     L += ["", "### Deployment on the true plant, and online learning", "",
           f"{args.n_targets} random targets (u = what the true cameras see of a reachable pose); coarse step, then up to "
           f"{args.max_fine} fine steps. Steps to {args.threshold_px:g} px: fine steps until the seen 4-D error is "
-          f"<= {args.threshold_px:g} px (median/mean over the targets that got there; `capped` counts the others as "
-          f"{args.max_fine}). Circle (Eq. 35) and line (Eq. 34): {args.n_path} points each, projected through the "
+          f"<= {args.threshold_px:g} px: median over all targets (a target that never got there counts as never), mean "
+          f"over the targets that got there, and `capped` = mean over all, the others counted as {args.max_fine}. Circle (Eq. 35) and line (Eq. 34): {args.n_path} points each, projected through the "
           "true cameras (so specified on the image plane), tracked in order with one fine step per point, lazy arm "
           "from the zero configuration; mean seen px after the fine step (in brackets: without the first point, "
-          "which starts from theta = 0). Online trials: one reach (coarse + 1 fine) to a random target, then "
-          "`learner.adapt` (Eq. 26 on the chosen sub-cluster's Jacobian); cumulative; evaluation itself does not learn.", "",
-          "| online trials | coarse px | 1 fine step px (median) | noise-free px | mm | steps to 1 px median / mean / capped | reach 1 px | circle px | line px |",
-          "|---|---|---|---|---|---|---|---|---|"]
-    for n, r in rows:
-        L.append(f"| {n} | {fmt(r['coarse_px'])} | {fmt(r['fine1_px'])} ({fmt(r['fine1_px_median'])}) | {fmt(r['fine1_clean_px'])} | "
-                 f"{fmt(r['fine1_mm'])} | {fmt(r['steps_1px_median'], 0)} / {fmt(r['steps_1px_mean'])} / {fmt(r['steps_1px_mean_capped'])} | "
-                 f"{100 * r['reach_1px_frac']:.0f} % | {fmt(r['circle_px'])} ({fmt(r['circle_px_from2'])}) | "
-                 f"{fmt(r['line_px'])} ({fmt(r['line_px_from2'])}) |")
-    last = rows[-1][1]
-    first = rows[0][1]
-    L += ["", "### Against the paper and the targets", "",
-          f"Measured: before online learning (N = {rows[0][0]}) and after N = {rows[-1][0]} trials.", "",
-          "| quantity | paper (real arm, §5.4) | target | aim (half) | measured N=" + str(rows[0][0]) + " | measured N=" + str(rows[-1][0]) + " | target met? |",
-          "|---|---|---|---|---|---|---|",
-          f"| px after one fine step (20 targets, mean) | {PAPER['fine1_px']:g} | <= {TARGET['fine1_px']:g} | <= {TARGET['fine1_px'] / 2:g} | "
-          f"{fmt(first['fine1_px'])} | {fmt(last['fine1_px'])} | {verdict(last['fine1_px'], TARGET['fine1_px'])} |",
-          f"| fine steps to 1 px (mean over targets, capped) | {PAPER['steps_1px']} | <= {TARGET['steps_1px']} | <= {TARGET['steps_1px'] / 2:g} | "
-          f"{fmt(first['steps_1px_mean_capped'])} ({100 * first['reach_1px_frac']:.0f} % reach) | {fmt(last['steps_1px_mean_capped'])} ({100 * last['reach_1px_frac']:.0f} % reach) | "
-          f"{verdict(last['steps_1px_mean_capped'] if last['reach_1px_frac'] == 1.0 else float('nan'), TARGET['steps_1px'])} |",
-          f"| circle on the image plane, mean px | {PAPER['track_px']:g} | <= {TARGET['track_px']:g} | <= {TARGET['track_px'] / 2:g} | "
-          f"{fmt(first['circle_px'])} | {fmt(last['circle_px'])} | {verdict(last['circle_px'], TARGET['track_px'])} |",
-          f"| line on the image plane, mean px | {PAPER['track_px']:g} | <= {TARGET['track_px']:g} | <= {TARGET['track_px'] / 2:g} | "
-          f"{fmt(first['line_px'])} | {fmt(last['line_px'])} | {verdict(last['line_px'], TARGET['track_px'])} |",
-          "", "`target met?` judges the last row (after online learning); the steps-to-1-px target counts as met only if "
-          "every target reached 1 px within the cap.", END, ""]
+          "which starts from theta = 0). Online trials: one reach (coarse + 1 fine) to a random target (lazy arm, "
+          "from where the last trial ended), then the online rule; counts are cumulative; evaluation itself does not learn.", "",
+          "Online rules: **adapt** = `learner.adapt` only (the library's online learning, Eq. 26 on the chosen "
+          "sub-cluster's Jacobian); **anchor** = `learner.adapt` plus this script's `shift_anchors` (the coarse "
+          f"error of each trial shifts the image anchors v^j of similar sub-clusters around the winner, rate "
+          f"{args.anchor_eta:g}, lattice width {args.anchor_sigma:g}; no extra robot move).", ""]
+    for mode, rows in results.items():
+        L += [f"**{mode}**", "",
+              "| online trials | coarse px | 1 fine step px (median) | noise-free px | mm | steps to 1 px median / mean / capped | reach 1 px | circle px | line px |",
+              "|---|---|---|---|---|---|---|---|---|"]
+        for n, r in rows:
+            L.append(f"| {n} | {fmt(r['coarse_px'])} | {fmt(r['fine1_px'])} ({fmt(r['fine1_px_median'])}) | {fmt(r['fine1_clean_px'])} | "
+                     f"{fmt(r['fine1_mm'])} | {fmt(r['steps_1px_median'], 0)} / {fmt(r['steps_1px_mean'])} / {fmt(r['steps_1px_mean_capped'])} | "
+                     f"{100 * r['reach_1px_frac']:.0f} % | {fmt(r['circle_px'])} ({fmt(r['circle_px_from2'])}) | "
+                     f"{fmt(r['line_px'])} ({fmt(r['line_px_from2'])}) |")
+        L.append("")
+    first = next(iter(results.values()))[0]
+    n0 = first[0]
+    first = first[1]
+    lasts = [(m_, rs[-1][0], rs[-1][1]) for m_, rs in results.items()]
+    head = " | ".join(f"{m_} N={n}" for m_, n, _ in lasts)
+    L += ["### Against the paper and the targets", "",
+          f"| quantity | paper (real arm, §5.4) | target | aim (half) | N={n0} | {head} | target met? (N={n0} / " + " / ".join(m_ for m_, _, _ in lasts) + ") |",
+          "|---|---|---|---|---|" + "---|" * len(lasts) + "---|"]
+
+    def line(label, key, paper, target, extra=None, all_reach=False):
+        rs = [first] + [r for _, _, r in lasts]
+        vals = [r[key] for r in rs]
+        shown = [fmt(v) + (extra(r) if extra else "") for v, r in zip(vals, rs)]
+        # a mean that counts never-reached targets as the cap is only a pass if every target got there
+        ver = " / ".join(verdict(v if (not all_reach or r["reach_1px_frac"] == 1.0) else float("nan"), target)
+                         for v, r in zip(vals, rs))
+        return f"| {label} | {paper:g} | <= {target:g} | <= {target / 2:g} | " + " | ".join(shown) + f" | {ver} |"
+
+    reach = lambda r: f" ({100 * r['reach_1px_frac']:.0f} % reach 1 px)"
+    L += [line("px after one fine step (20 targets, mean)", "fine1_px", PAPER["fine1_px"], TARGET["fine1_px"]),
+          line("fine steps to 1 px, median (not reached = never)", "steps_1px_median", PAPER["steps_1px"], TARGET["steps_1px"], reach),
+          line("fine steps to 1 px, mean (not reached = cap)", "steps_1px_mean_capped", PAPER["steps_1px"], TARGET["steps_1px"],
+               all_reach=True),
+          line("circle on the image plane, mean px", "circle_px", PAPER["track_px"], TARGET["track_px"]),
+          line("line on the image plane, mean px", "line_px", PAPER["track_px"], TARGET["track_px"]),
+          "", "The paper's 15 steps is an average; the mean here counts a target that never got to 1 px within "
+          f"the cap as {args.max_fine} steps, and is judged met only if every target got there.", END, ""]
     return "\n".join(L)
 
 
@@ -325,18 +379,30 @@ def main(argv=None) -> None:
     ref = evaluate(learner, ucal, ref_targets, {}, args, 0)
     log(f"on the calibrated model itself: 1 fine step {ref['fine1_px']:.2f} px, steps to 1 px "
         f"{ref['steps_1px_mean_capped']:.1f}")
-    rows, state, done = [], {}, 0
-    for n in trials:
-        online(learner, uplant, true, n - done, args, state)
-        done = n
-        r = evaluate(learner, uplant, targets, paths, args, 0)
-        rows.append((n, r))
-        log(f"N={n}: coarse {r['coarse_px']:.1f} px, 1 fine {r['fine1_px']:.2f} px, steps to 1 px "
-            f"{r['steps_1px_mean_capped']:.1f} ({100 * r['reach_1px_frac']:.0f} %), circle {r['circle_px']:.2f} px, "
-            f"line {r['line_px']:.2f} px")
+    modes = [m_ for m_ in args.modes.split(",") if m_]
+    if not modes or any(m_ not in ("adapt", "anchor") for m_ in modes):
+        raise SystemExit(f"error: --modes takes adapt and/or anchor, got {args.modes!r}")
+    trained = {k: v.clone() for k, v in learner.state.items()}
+    results = {}
+    for mode in modes:
+        learner.state = {k: v.clone() for k, v in trained.items()}
+        learner._cond = None
+        rows, state, done = [], {}, 0
+        results[mode] = rows
+        for n in trials:
+            online(learner, uplant, true, n - done, args, state, mode)
+            done = n
+            if n == 0 and mode != modes[0]:  # nothing learnt yet: the same as the first mode's row
+                rows.append((n, results[modes[0]][0][1]))
+                continue
+            r = evaluate(learner, uplant, targets, paths, args, 0)
+            rows.append((n, r))
+            log(f"{mode} N={n}: coarse {r['coarse_px']:.1f} px, 1 fine {r['fine1_px']:.2f} px, steps to 1 px "
+                f"{r['steps_1px_mean_capped']:.1f} ({100 * r['reach_1px_frac']:.0f} %), circle {r['circle_px']:.2f} px, "
+                f"line {r['line_px']:.2f} px")
     wall = time.perf_counter() - t_start
     cmd = "python scripts/sim2real.py " + " ".join(sys.argv[1:] if argv is None else argv)
-    section = report_md(args, cmd, true, calib, train_sec, rows, args.n_train, wall)
+    section = report_md(args, cmd, true, calib, train_sec, results, args.n_train, wall)
     section = section.replace(END, f"\nReference, the same network on the calibrated model it was trained on "
                                    f"(same targets, noise-free): coarse {ref['coarse_px']:.1f} px, one fine step "
                                    f"{ref['fine1_px']:.2f} px, fine steps to 1 px {ref['steps_1px_mean_capped']:.1f} "
@@ -346,7 +412,7 @@ def main(argv=None) -> None:
     if args.json:
         Path(args.json).write_text(json.dumps(
         {"args": vars(args), "imperfection": true.imperfection, "calibration": calib, "train_seconds": train_sec,
-             "reference_calibrated": ref, "rows": [{"trials": n, **r} for n, r in rows]}, indent=2, default=float))
+             "reference_calibrated": ref, "rows": {m_: [{"trials": n, **r} for n, r in rs] for m_, rs in results.items()}}, indent=2, default=float))
     print(section)
 
 

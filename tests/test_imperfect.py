@@ -97,13 +97,15 @@ def test_joint_offsets(nominal, theta):
 def test_camera_shift(nominal):
     true = make_true_plant(nominal, **only(camera_shift_mm=5.0, camera_rot_deg=0.3), generator=gen(0))
     for c_t, c_n in zip(true.rig.cameras, nominal.rig.cameras):
+        c_t, c_n = c_t.to_config(), c_n.to_config()  # plain floats
         for k in ("rx", "ry", "rz"):
-            assert abs(abs(float((getattr(c_t, k) - getattr(c_n, k)).detach())) - math.radians(0.3)) < 1e-12
+            assert abs(abs(c_t[k] - c_n[k]) - math.radians(0.3)) < 1e-12
         for k in ("tx", "ty", "tz"):
-            assert abs(abs(float((getattr(c_t, k) - getattr(c_n, k)).detach())) - 0.005) < 1e-12
+            assert abs(abs(c_t[k] - c_n[k]) - 0.005) < 1e-12
         for k in ("f", "kappa1", "cx", "cy", "sx"):  # intrinsics are where the nominal says
-            assert float(getattr(c_t, k)) == float(getattr(c_n, k))
-        dR = c_t.rotation() @ c_n.rotation().T
+            assert c_t[k] == c_n[k]
+        rot = lambda c: rotation_matrix(*(torch.tensor(c[k], dtype=F64) for k in ("rx", "ry", "rz")))
+        dR = rot(c_t) @ rot(c_n).T
         ang = math.acos(max(-1.0, min(1.0, (float(torch.trace(dR)) - 1) / 2)))
         assert 0.2 < math.degrees(ang) < 0.3 * math.sqrt(3) + 0.05
     # the image of the same points moves by a few pixels

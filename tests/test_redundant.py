@@ -41,6 +41,7 @@ def _sc_cfg(**over):
     # the test-time refinements are tested on their own below; elsewhere they are off so each
     # mechanism is checked against its hand-worked reference
     cfg.max_cond_ratio = 0.0
+    cfg.anchor_radius = 0.0
     cfg.broyden = False
     for k, v in over.items():
         cfg[k] = v
@@ -624,3 +625,19 @@ def test_broyden_and_cond_filter_in_reach(plant, trained):
     chosen = torch.gather(c.cond, 2, choose(c, "ma").unsqueeze(-1)).squeeze(-1)
     assert bool((chosen <= 2.0 * best + 1e-9).all())
     lr.max_cond_ratio = 0.0
+
+
+def test_anchor_radius_keeps_only_nearby_anchors(plant, trained):
+    lr, u = trained
+    lr.anchor_radius, min_moves = 0.05, lr.min_moves
+    lr.min_moves = 0  # so the live slots are the ones the radius filters
+    c, mu = lr.candidates(u, None)
+    d = (u.unsqueeze(-2) - lr.state["v"][lr.seeds.view(-1, 1), mu]).norm(dim=-1)
+    live = torch.arange(lr.capacity) < lr.state["count"][lr.seeds.view(-1, 1), mu].unsqueeze(-1)
+    nearest = torch.where(live, d, torch.full_like(d, float("inf"))).amin(-1, keepdim=True)
+    assert bool((d[c.mask] <= (nearest.expand_as(d))[c.mask] + 0.05 + 1e-12).all())
+    assert bool(c.mask.any(-1).all())  # every target keeps at least its nearest-anchor candidate
+    lr.anchor_radius = 0.0
+    c_all, _ = lr.candidates(u, None)
+    assert int(c_all.mask.sum()) > int(c.mask.sum())
+    lr.min_moves = min_moves

@@ -74,6 +74,7 @@ class ModelConf:
     backtracks: int = 3  # test time: halvings of a fine step that made the image error worse
     limit_aware: bool = True  # keep every output inside the joint limits by scaling steps
     broyden: bool = True  # test time: each reach refines its own copy of A from its moves (secant)
+    anchor_radius: float = 0.05  # test time: only anchors within this of the nearest compete (normalised px; 0: off)
     max_cond_ratio: float = 2.0  # test time: only A with cond <= ratio x the neuron's best compete (0: off)
 
 

@@ -21,5 +21,6 @@ explore: 0.05
 min_moves: 50
 backtracks: 3
 limit_aware: true
+anchor_radius: 0.05     # normalised image units (about 8 px)
 max_cond_ratio: 2.0
 broyden: true

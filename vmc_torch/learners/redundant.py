@@ -12,6 +12,9 @@ departs from; the learner only commands the arm and looks (no model Jacobian, no
   move, so every image direction is excited (drawn per seed before training).
 - min_moves (§4.4): at test time only sub-clusters whose Jacobian has seen that many moves compete
   (all compete where none has).
+- anchor_radius (§4.4): only sub-clusters whose anchor v^j is within this distance (normalised
+  image units) of the winner's nearest anchor to the target compete: the linearisation of Eq. (23)
+  is good near its anchor only, and the error after one fine step grows with ||u_t - v^j||.
 - max_cond_ratio (§4.4): only sub-clusters whose A has cond(A) within this factor of the winner's
   best compete (the tail of LA / MA came from ill-conditioned Jacobians); 0 turns it off.
 - backtracks (Eq. 28): a test fine step that made the image error worse is halved, up to n times,
@@ -47,7 +50,8 @@ class RedundantSOM(SubclusterSOM):
 
     def __init__(self, *args, anchor: bool = True, jacobian: str = "rls", forget: float = 0.95,
                  ridge: float = 1e-4, explore: float = 0.02, min_moves: int = 50, backtracks: int = 3,
-                 limit_aware: bool = True, max_cond_ratio: float = 0.0, broyden: bool = True, **kwargs):
+                 limit_aware: bool = True, max_cond_ratio: float = 0.0, broyden: bool = True,
+                 anchor_radius: float = 0.0, **kwargs):
         super().__init__(*args, **kwargs)
         if jacobian not in JACOBIAN_RULES:
             raise ConfigError(f"model.jacobian {jacobian!r} not supported. Available: {', '.join(JACOBIAN_RULES)}")
@@ -66,6 +70,9 @@ class RedundantSOM(SubclusterSOM):
             raise ConfigError(f"model.max_cond_ratio must be 0 (off) or >= 1, got {max_cond_ratio}")
         self.max_cond_ratio = float(max_cond_ratio)
         self.broyden = bool(broyden)
+        if anchor_radius < 0:
+            raise ConfigError(f"model.anchor_radius must be >= 0 (normalised image units; 0: off), got {anchor_radius}")
+        self.anchor_radius = float(anchor_radius)
 
     def state_shapes(self):
         S, L, n = self.n_seeds, self.lattice.size, self.n_joints
@@ -157,6 +164,10 @@ class RedundantSOM(SubclusterSOM):
         if self.min_moves > 0:  # only sub-clusters whose Jacobian has seen enough moves compete
             trained = mask & (self.state["moves"][idx, mu] >= self.min_moves)
             mask = torch.where(trained.any(-1, keepdim=True), trained, mask)
+        if self.anchor_radius > 0 and self.anchor:  # the linearisation is good near its anchor only
+            d = (u.unsqueeze(-2) - self.state["v"][idx, mu]).norm(dim=-1)  # [S, T, C]
+            nearest = torch.where(mask, d, torch.full_like(d, float("inf"))).amin(-1, keepdim=True)
+            mask = mask & (d <= nearest + self.anchor_radius)
         if self.max_cond_ratio > 0:  # only well-conditioned Jacobians compete: cond <= ratio x the best
             best = torch.where(mask, c.cond, torch.full_like(c.cond, float("inf"))).amin(-1, keepdim=True)
             mask = mask & (c.cond <= self.max_cond_ratio * best)
