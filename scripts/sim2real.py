@@ -30,7 +30,6 @@ from omegaconf import OmegaConf
 
 from vmc_torch.calibration import calibrate, parameter_errors, reprojection_error
 from vmc_torch.camera import StereoRig
-from vmc_torch.criteria import choose
 from vmc_torch.evaluate import track
 from vmc_torch.imperfect import calibration_data, make_true_plant
 from vmc_torch.learners import UnitPlant
@@ -71,7 +70,7 @@ def parse(argv=None):
     p.add_argument("--dtype", default="float32", choices=("float32", "float64"))
     p.add_argument("--modes", default="adapt,anchor",
                    help="online-learning rules to compare: adapt (learner.adapt only, Eq. 26) and/or "
-                        "anchor (learner.adapt + this script's anchor shift, see shift_anchors)")
+                        "anchor (learner.adapt + the anchors' online rule, RedundantSOM.adapt with online_anchor_eta)")
     p.add_argument("--anchor-eta", type=float, default=0.5, help="anchor-shift rate")
     p.add_argument("--anchor-sigma", type=float, default=1.5, help="anchor-shift lattice neighbourhood width")
     p.add_argument("--json", default=None, help="also write the numbers to this JSON file")
@@ -178,30 +177,6 @@ def evaluate(learner, uplant, targets, paths, args, seed_offset):
 
 # ------------------------------------------------------------------------------------------ (d)
 @torch.no_grad()
-def shift_anchors(learner, u, result, criterion, theta_current, eta=0.5, sigma=1.5, max_unit=0.2):
-    """Experimental online rule (not in the library): learn the sim-to-real bias of the anchors.
-
-    RedundantSOM's coarse move is theta0 = theta^j + A^j (u - v^j) around the anchor v^j, where
-    the *model* saw theta^j. On the true arm theta^j is seen at v^j + b (b: the model's error), so
-    the coarse move lands near u + b: the coarse error e = v0 - u measures b with no extra move.
-    Every live sub-cluster similar to the chosen one (||theta^j - theta^beta|| < K, §4.5) of the
-    winner and its lattice neighbours gets v^j += eta h e, h = exp(-||gamma - mu||^2 / sigma^2).
-    Skipped where ||e|| > max_unit (a coarse move that the limits cut short). u [S, T, 4] unit."""
-    c, mu = learner.candidates(u, theta_current)
-    beta = choose(c, criterion)  # [S, T]
-    idx = learner.seeds.view(-1, 1)
-    th_b = learner.state["theta"][idx, mu, beta]  # [S, T, 6]
-    e = result.v[0] - u  # [S, T, 4] unit
-    ok = e.norm(dim=-1) <= max_unit
-    th = learner.state["theta"]  # [S, L, C, 6]
-    live = torch.arange(th.shape[2], device=th.device) < learner.state["count"].unsqueeze(-1)  # [S, L, C]
-    for t in range(u.shape[1]):
-        h = torch.exp(-learner.lattice.dist2[mu[:, t]] / sigma ** 2)  # [S, L]
-        similar = (th - th_b[:, t, None, None, :]).norm(dim=-1) < learner.K
-        wgt = eta * h.unsqueeze(-1) * (live & similar) * ok[:, t, None, None]
-        learner.state["v"] = learner.state["v"] + wgt.unsqueeze(-1) * e[:, t, None, None, :]
-
-
 def online(learner, uplant, true, n, args, state, mode="adapt"):
     """n more trials of online learning: reach a random target (seen by the true cameras), adapt
     (and, mode "anchor", shift the anchors)."""
@@ -216,8 +191,9 @@ def online(learner, uplant, true, n, args, state, mode="adapt"):
             tc = norm.theta_to_unit(true.sample_workspace(1, g)[0]).expand(S, 1, -1)
         uplant.generator = g
         r = learner.reach(u, uplant, args.criterion, tc, 1)
-        if mode == "anchor":  # before adapt: the same winner and choice the reach used
-            shift_anchors(learner, u, r, args.criterion, tc, args.anchor_eta, args.anchor_sigma)
+        # mode "anchor": RedundantSOM.adapt also moves the anchors (online_anchor_eta > 0)
+        learner.online_anchor_eta = args.anchor_eta if mode == "anchor" else 0.0
+        learner.online_anchor_sigma = args.anchor_sigma
         learner.adapt(u, r, uplant, args.criterion, tc)
         state["theta_c"] = r.theta[-1]  # lazy arm: the next trial starts where this one ended
 
@@ -283,7 +259,7 @@ def report_md(args, cmd, true, calib, train_sec, results, n_train_used, wall):
           "which starts from theta = 0). Online trials: one reach (coarse + 1 fine) to a random target (lazy arm, "
           "from where the last trial ended), then the online rule; counts are cumulative; evaluation itself does not learn.", "",
           "Online rules: **adapt** = `learner.adapt` only (the library's online learning, Eq. 26 on the chosen "
-          "sub-cluster's Jacobian); **anchor** = `learner.adapt` plus this script's `shift_anchors` (the coarse "
+          "sub-cluster's Jacobian); **anchor** = `learner.adapt` with `online_anchor_eta` > 0 (the coarse "
           f"error of each trial shifts the image anchors v^j of similar sub-clusters around the winner, rate "
           f"{args.anchor_eta:g}, lattice width {args.anchor_sigma:g}; no extra robot move).", ""]
     for mode, rows in results.items():

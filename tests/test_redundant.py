@@ -641,3 +641,25 @@ def test_anchor_radius_keeps_only_nearby_anchors(plant, trained):
     c_all, _ = lr.candidates(u, None)
     assert int(c_all.mask.sum()) > int(c.mask.sum())
     lr.min_moves = min_moves
+
+
+def test_online_anchor_rule_moves_similar_anchors_by_the_coarse_error(plant, trained):
+    lr, u = trained
+    up = UnitPlant(plant, limiter=True)
+    u1 = u[:, :1]
+    res = lr.reach(u1, up, "ma", None, fine_steps=1)
+    before = lr.state["v"].clone()
+    c, mu = lr.candidates(u1, None)
+    beta = choose(c, "ma")  # the choice the reach made (before the anchors move)
+    lr.online_anchor_eta, lr.online_anchor_sigma = 0.5, 1.5
+    lr.adapt(u1, res, up, "ma", None)
+    lr.online_anchor_eta = 0.0
+    moved = (lr.state["v"] - before).norm(dim=-1) > 0  # [S, L, C]
+    e = res.v[0] - u1  # the coarse error, [S, 1, 4]
+    s = 0
+    # the chosen sub-cluster itself moved by eta * h(0) * e = 0.5 e
+    delta = lr.state["v"][s, mu[s, 0], beta[s, 0]] - before[s, mu[s, 0], beta[s, 0]]
+    if float(e[s, 0].norm()) <= 0.2:
+        torch.testing.assert_close(delta, 0.5 * e[s, 0], rtol=0, atol=1e-9)
+    assert bool(moved.any())
+    lr.state["v"] = before

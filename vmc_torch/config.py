@@ -75,6 +75,8 @@ class ModelConf:
     limit_aware: bool = True  # keep every output inside the joint limits by scaling steps
     broyden: bool = True  # test time: each reach refines its own copy of A from its moves (secant)
     anchor_radius: float = 0.05  # test time: only anchors within this of the nearest compete (normalised px; 0: off)
+    online_anchor_eta: float = 0.5  # online learning: anchors learn the plant's bias from coarse errors (0: off)
+    online_anchor_sigma: float = 1.5  # ... over the lattice neighbours, exp(-d^2 / sigma^2)
     max_cond_ratio: float = 2.0  # test time: only A with cond <= ratio x the neuron's best compete (0: off)
 
 

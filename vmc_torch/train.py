@@ -41,7 +41,8 @@ def build_learner(model_cfg, n_seeds: int, n_train: int, n_joints: int, device, 
     if m.name == "sc":
         kwargs.update(anchor=m.anchor, jacobian=m.jacobian, forget=m.forget, ridge=m.ridge, explore=m.explore,
                       min_moves=m.min_moves, backtracks=m.backtracks, limit_aware=m.limit_aware,
-                      max_cond_ratio=m.max_cond_ratio, broyden=m.broyden, anchor_radius=m.anchor_radius)
+                      max_cond_ratio=m.max_cond_ratio, broyden=m.broyden, anchor_radius=m.anchor_radius,
+                      online_anchor_eta=m.online_anchor_eta, online_anchor_sigma=m.online_anchor_sigma)
     return cls(lattice, n_seeds, schedules, **kwargs)
 
 

@@ -23,4 +23,6 @@ backtracks: 3
 limit_aware: true
 anchor_radius: 0.05     # normalised image units (about 8 px)
 max_cond_ratio: 2.0
+online_anchor_eta: 0.5   # online=true only: anchors learn the deployed plant's bias
+online_anchor_sigma: 1.5
 broyden: true

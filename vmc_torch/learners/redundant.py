@@ -22,6 +22,8 @@ departs from; the learner only commands the arm and looks (no model Jacobian, no
 - broyden (Eq. 28): each reach refines its own copy of the chosen A from the moves it makes (the
   coarse move from the anchor, then every fine move) by Broyden's secant update, so repeated fine
   steps converge instead of stalling where A was never excited; the network is not changed.
+- online_anchor_eta (§5.2's online fine-tuning): while solving online, the anchors also learn the
+  deployed plant's bias from each coarse move's error (see `adapt`); 0 turns it off.
 - limit_aware (§4.4): candidates whose coarse output leaves the limits are dropped when another
   is inside; components that push a joint already on its limit outward are dropped, and what is
   left of every coarse offset and fine step is scaled (direction kept) to stay inside, so no
@@ -51,7 +53,8 @@ class RedundantSOM(SubclusterSOM):
     def __init__(self, *args, anchor: bool = True, jacobian: str = "rls", forget: float = 0.95,
                  ridge: float = 1e-4, explore: float = 0.02, min_moves: int = 50, backtracks: int = 3,
                  limit_aware: bool = True, max_cond_ratio: float = 0.0, broyden: bool = True,
-                 anchor_radius: float = 0.0, **kwargs):
+                 anchor_radius: float = 0.0, online_anchor_eta: float = 0.0, online_anchor_sigma: float = 1.5,
+                 **kwargs):
         super().__init__(*args, **kwargs)
         if jacobian not in JACOBIAN_RULES:
             raise ConfigError(f"model.jacobian {jacobian!r} not supported. Available: {', '.join(JACOBIAN_RULES)}")
@@ -73,6 +76,10 @@ class RedundantSOM(SubclusterSOM):
         if anchor_radius < 0:
             raise ConfigError(f"model.anchor_radius must be >= 0 (normalised image units; 0: off), got {anchor_radius}")
         self.anchor_radius = float(anchor_radius)
+        if online_anchor_eta < 0 or not online_anchor_sigma > 0:
+            raise ConfigError(f"model.online_anchor_eta must be >= 0 and model.online_anchor_sigma > 0, "
+                              f"got {online_anchor_eta}, {online_anchor_sigma}")
+        self.online_anchor_eta, self.online_anchor_sigma = float(online_anchor_eta), float(online_anchor_sigma)
 
     def state_shapes(self):
         S, L, n = self.n_seeds, self.lattice.size, self.n_joints
@@ -147,6 +154,32 @@ class RedundantSOM(SubclusterSOM):
         A_new = torch.linalg.solve(bank["R"], bank["Q"].transpose(-1, -2)).transpose(-1, -2)  # Q R^-1, R symmetric
         bank["A"] = torch.where(live[..., None, None], A_new, bank["A"])
         bank["moves"] = bank["moves"] + live * len(pairs)
+
+    # ------------------------------------------------------------------ online learning
+    @torch.no_grad()
+    def adapt(self, u: torch.Tensor, result, plant: UnitPlant, criterion="la", theta_current=None) -> None:
+        """Online learning while solving: Eq. (26) on the chosen sub-cluster (as sc_paper), then,
+        with online_anchor_eta > 0, the anchors learn the plant's bias from the coarse move.
+
+        On a plant that differs from the one trained on, theta^j is seen at v^j + b, so the coarse
+        move lands near u + b: its error e = v0 - u measures b with no extra move. Every live
+        sub-cluster similar to the chosen one (within K, §4.5) of the winner and its lattice
+        neighbours gets v^j += eta h e, h = exp(-||gamma - mu||^2 / sigma^2); skipped where
+        ||e|| > 0.2 (a coarse move the limits cut short).  u [S, T, 4] unit."""
+        if self.online_anchor_eta > 0 and self.anchor:
+            c, mu = self.candidates(u, theta_current)
+            beta = choose(c, criterion)  # [S, T]: the choice the reach made
+            idx = self.seeds.view(-1, 1)
+            th_b = self.state["theta"][idx, mu, beta]  # [S, T, 6]
+            e = result.v[0] - u  # [S, T, 4]
+            ok = (e.norm(dim=-1) <= 0.2).to(self.dtype)  # [S, T]
+            th = self.state["theta"]  # [S, L, C, 6]
+            live = torch.arange(self.capacity, device=self.device) < self.state["count"].unsqueeze(-1)
+            h = torch.exp(-self.lattice.dist2[mu] / self.online_anchor_sigma ** 2)  # [S, T, L]
+            similar = (th.unsqueeze(1) - th_b[:, :, None, None]).norm(dim=-1) < self.K  # [S, T, L, C]
+            w = self.online_anchor_eta * h.unsqueeze(-1) * (live.unsqueeze(1) & similar) * ok[..., None, None]
+            self.state["v"] = self.state["v"] + torch.einsum("stlc,std->slcd", w, e)
+        super().adapt(u, result, plant, criterion, theta_current)
 
     # ------------------------------------------------------------------ solving
     def query(self, u: torch.Tensor, criterion="la", theta_current=None):
