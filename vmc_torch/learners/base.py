@@ -194,19 +194,14 @@ class Learner:
 
         u [S, T, 4] unit targets; theta_current [S, T, 6] unit (lazy arm).  Commands pass the
         plant's limiter; `outside` records where the network asked for more than the limits.
-        `query(u, criterion, theta_current) -> (theta0, A[, (theta_anchor, v_anchor)])` replaces
-        `self.query` (e.g. Eqs. 32-33); the anchor, where given, is where A was linearised.
+        `query(u, criterion, theta_current) -> (theta0, A)` replaces `self.query` (e.g. Eqs. 32-33).
         """
         if fine_steps < 0:
             raise ConfigError(f"fine_steps must be >= 0, got {fine_steps}")
-        answer = (query or self.query)(u, criterion, theta_current)
-        theta0, A = answer[:2]
+        theta0, A = (query or self.query)(u, criterion, theta_current)
         thetas, vs, xs, outs = [], [], [], []
         theta, outside = plant.command(theta0)
         v, x = plant.observe(theta)
-        if self.broyden and len(answer) > 2:  # the coarse move from the anchor (theta^j, v^j) teaches A too
-            theta_anchor, v_anchor = answer[2]
-            A = broyden_update(A, theta - theta_anchor, v - v_anchor)
         moves = torch.ones(theta.shape[:-1], device=theta.device, dtype=theta.dtype)
         for k in range(fine_steps + 1):
             if k > 0:

@@ -19,9 +19,10 @@ departs from; the learner only commands the arm and looks (no model Jacobian, no
   best compete (the tail of LA / MA came from ill-conditioned Jacobians); 0 turns it off.
 - backtracks (Eq. 28): a test fine step that made the image error worse is halved, up to n times,
   and undone if it is still worse (the arm goes back), so the image error never grows.
-- broyden (Eq. 28): each reach refines its own copy of the chosen A from the moves it makes (the
-  coarse move from the anchor, then every fine move) by Broyden's secant update, so repeated fine
-  steps converge instead of stalling where A was never excited; the network is not changed.
+- broyden (Eq. 28): each reach refines its own copy of the chosen A from every fine move it tries
+  (Broyden's secant update), so repeated fine steps converge instead of stalling where A was
+  never excited; the network is not changed. (Learning from the coarse move off the anchor too
+  was tried: it cost a little at one fine step and gained nothing later.)
 - online_anchor_eta (§5.2's online fine-tuning): while solving online, the anchors also learn the
   deployed plant's bias from each coarse move's error (see `adapt`); 0 turns it off.
 - limit_aware (§4.4): candidates whose coarse output leaves the limits are dropped when another
@@ -182,14 +183,6 @@ class RedundantSOM(SubclusterSOM):
         super().adapt(u, result, plant, criterion, theta_current)
 
     # ------------------------------------------------------------------ solving
-    def query(self, u: torch.Tensor, criterion="la", theta_current=None):
-        """Eq. (27) around the anchor: (theta0, A, (theta^beta, v^beta)) — the anchor lets the reach
-        learn from its coarse move (broyden)."""
-        c, mu = self.candidates(u, theta_current)
-        beta = choose(c, criterion)
-        v_anchor = self.pick(self.state["v"][self.seeds.view(-1, 1), mu], beta)
-        return self.pick(c.theta0, beta), self.pick(c.A, beta), (self.pick(c.theta_centre, beta), v_anchor)
-
     def candidates(self, u: torch.Tensor, theta_current=None):
         c, mu = super().candidates(u, theta_current)
         idx = self.seeds.view(-1, 1)
