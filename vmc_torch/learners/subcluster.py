@@ -118,7 +118,7 @@ class SubclusterSOM(Learner):
         # Case II(b), Eq. (22): h_beta_j = exp(-(beta - j)^2 / (2 sigma_t^2)) over live slots
         h_sub = torch.exp(-(beta.unsqueeze(-1) - slot).to(self.dtype).square() / (2 * self.sigma_sub ** 2))
         h_sub = h_sub * (live & ~create.unsqueeze(-1))
-        bank["theta"] = th + lr["eta_t"] * h_sub.unsqueeze(-1) * (theta_t.unsqueeze(1) - th)
+        bank["theta"] = torch.lerp(th, theta_t.unsqueeze(1).expand_as(th), lr["eta_t"] * h_sub.unsqueeze(-1))
         # Case I / II(c): theta_t becomes centre N_mu + 1
         new = (slot == N.unsqueeze(-1)) & create.unsqueeze(-1)  # [S, C]
         self.new_subclusters(bank, new, mu, beta, N, u_t, theta_t)
@@ -169,13 +169,13 @@ class SubclusterSOM(Learner):
 
     def learn_jacobians(self, bank, live, theta0, v0, theta1, v1, lr) -> None:
         """Eqs. (25)-(26) from the fine move, guarded where ||dv||^2 is tiny."""
-        S, C = live.shape
         A = bank["A"]
         dv = v1 - v0
         dtheta = theta1 - theta0
         dv2 = dv.square().sum(-1)  # [S, C]
         gain = torch.where(live & (dv2 > EPS_DV2), lr["eta_a"] / dv2.clamp_min(EPS_DV2), torch.zeros_like(dv2))
-        bank["A"] = A + gain.view(S, C, 1, 1) * (dtheta - _mv(A, dv)).unsqueeze(-1) * dv.unsqueeze(-2)
+        err = gain.unsqueeze(-1) * (dtheta - _mv(A, dv))  # [S, C, 6]
+        bank["A"] = torch.addcmul(A, err.unsqueeze(-1), dv.unsqueeze(-2))
 
     # ------------------------------------------------------------------ solving, §4.3-4.5
     def cond(self) -> torch.Tensor:
