@@ -53,13 +53,15 @@ def resolve_dtype(name: str) -> torch.dtype:
     return DTYPES[name]
 
 
-def start_run(cfg):
+def start_run(cfg, n_seeds: int = 1):
     """What every entry point does first: -> (device, dtype, run directory).  Sets the torch CPU
-    threads (the hot loops' tensors are small: extra threads only contend)."""
+    threads: `cfg.threads`, or with 0 one thread for up to 2 seeds (the step's tensors are small,
+    extra threads only contend) and every core for a larger batch of seeds."""
+    import os
     from pathlib import Path
 
     from hydra.core.hydra_config import HydraConfig
 
     device, dtype = resolve_device(cfg.device), resolve_dtype(cfg.dtype)
-    torch.set_num_threads(cfg.threads)
+    torch.set_num_threads(cfg.threads if cfg.threads > 0 else (1 if n_seeds <= 2 else os.cpu_count() or 1))
     return device, dtype, Path(HydraConfig.get().runtime.output_dir)

@@ -118,7 +118,7 @@ class TrainApp:
     seed: int = 0
     device: str = "cpu"
     dtype: str = "float32"
-    threads: int = 1  # torch CPU threads: the step's tensors are small, extra threads only contend
+    threads: int = 0  # torch CPU threads; 0 = auto: 1 for up to 2 seeds (small tensors), all cores for more
 
 
 @dataclass
@@ -174,7 +174,7 @@ def validate_train_app(cfg) -> None:
     check_positive("eval.report_step", cfg.eval.report_step, minimum=0)
     check_positive("eval.chunk", cfg.eval.chunk)
     check_positive("log.every", cfg.log.every)
-    check_positive("threads", cfg.threads)
+    check_positive("threads", cfg.threads, minimum=0)  # 0: auto
     if cfg.seed < 0:
         raise ConfigError(f"seed must be >= 0, got {cfg.seed}")
     m = cfg.model

@@ -82,7 +82,7 @@ def print_table(report: Dict, run_dir: Path, task: str = "isolated", tensorboard
 @entry_point("train")
 def main(cfg) -> None:
     validate_train_app(cfg)
-    device, dtype, run_dir = start_run(cfg)
+    device, dtype, run_dir = start_run(cfg, cfg.n_seeds)
     plant = build_plant(cfg, device, dtype)
     seeds = [cfg.seed + k for k in range(cfg.n_seeds)]
 
