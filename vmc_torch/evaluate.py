@@ -55,13 +55,12 @@ def track(learner, uplant, points, criterion, fine_steps: int, online: bool, nei
     u_px = plant.project(x)
     u_all = norm.u_to_unit(u_px)
     theta_c = norm.theta_to_unit(torch.zeros(S, 1, plant.n_joints, device=plant.device, dtype=plant.dtype))
+    query = None
+    if neighbourhood and hasattr(learner, "query_neighbourhood"):
+        query = lambda uu, crit, tc: learner.query_neighbourhood(uu, crit, tc, sigma=sigma)
     parts, finals = [], []
     for p in range(x.shape[0]):  # a trajectory is sequential: each point starts from the last
         u = u_all[p].expand(S, 1, -1)
-        if neighbourhood and hasattr(learner, "query_neighbourhood"):
-            query = lambda uu, crit, tc: learner.query_neighbourhood(uu, crit, tc, sigma=sigma)
-        else:
-            query = None
         result = learner.reach(u, uplant, criterion, theta_c, fine_steps, query=query)
         if online:
             learner.adapt(u, result, uplant, criterion, theta_c)

@@ -242,13 +242,20 @@ class Learner:
         return ReachResult(torch.stack(thetas), torch.stack(vs), torch.stack(xs), torch.stack(outs), moves)
 
 
-def broyden_update(A: torch.Tensor, dtheta: torch.Tensor, dv: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
-    """Broyden's secant update of an inverse Jacobian from one move: A + (dtheta - A dv) dv^T / ||dv||^2
-    (the rank-one step of Eq. (26) with rate 1), skipped where ||dv||^2 <= eps.  A [..., 6, 4]."""
+EPS_DV2 = 1e-12  # Eqs. (12), (26) guard: no Jacobian step from a move that was not seen to move
+
+
+def secant_gain(dv: torch.Tensor) -> torch.Tensor:
+    """1 / ||dv||^2, and 0 where ||dv||^2 <= EPS_DV2 (the normalised step of Eqs. (12), (26)): [...]."""
     dv2 = dv.square().sum(-1)
-    gain = torch.where(dv2 > eps, 1.0 / dv2.clamp_min(eps), torch.zeros_like(dv2))
-    err = dtheta - (A @ dv.unsqueeze(-1)).squeeze(-1)
-    return A + (gain.unsqueeze(-1) * err).unsqueeze(-1) * dv.unsqueeze(-2)
+    return torch.where(dv2 > EPS_DV2, 1.0 / dv2.clamp_min(EPS_DV2), torch.zeros_like(dv2))
+
+
+def broyden_update(A: torch.Tensor, dtheta: torch.Tensor, dv: torch.Tensor, rate=1.0) -> torch.Tensor:
+    """The rank-one secant step of Eq. (26): A + rate (dtheta - A dv) dv^T / ||dv||^2 (Broyden's
+    update at rate 1), skipped where ||dv||^2 is tiny.  A [..., 6, 4]; rate a float or [...]."""
+    err = (rate * secant_gain(dv)).unsqueeze(-1) * (dtheta - (A @ dv.unsqueeze(-1)).squeeze(-1))
+    return torch.addcmul(A, err.unsqueeze(-1), dv.unsqueeze(-2))
 
 
 def free_step(theta: torch.Tensor, step: torch.Tensor, tol: float = 1e-9) -> torch.Tensor:

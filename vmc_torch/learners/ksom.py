@@ -12,9 +12,8 @@ import torch
 
 from ..criteria import Criterion
 from ..lattice import Lattice, Schedules
-from .base import Learner, UnitPlant, per_seed, uniform
+from .base import Learner, UnitPlant, per_seed, secant_gain, uniform
 
-EPS_DV2 = 1e-12  # Eq. (12) guard: no Jacobian step when the fine move was not seen to move
 
 
 class KSOM(Learner):
@@ -76,15 +75,14 @@ class KSOM(Learner):
         # same vector for every gamma
         e_theta = theta0 - (b + mv(A_bar, v0))
         # Eq. (12): Delta A_gamma = (h_gamma / s) e_A dv^T / ||dv||^2, guarded where ||dv||^2 is tiny
-        dv2 = dv.square().sum(-1)  # [S]
-        gain = torch.where(dv2 > EPS_DV2, 1.0 / dv2.clamp_min(EPS_DV2), torch.zeros_like(dv2))
+        gain = secant_gain(dv)  # [S]
         e_A = dtheta_out - mv(A_bar, dv)  # [S, 6]
         outer = (e_A.unsqueeze(-1) * dv.unsqueeze(-2)).unsqueeze(1)  # [S, 1, 6, 4]
         # Eqs. (13)-(15), all from the parameters before this step (one fused op per tensor)
         self.update_weights(u_t, h, lr["eta_w"])
         self.state["theta"] = torch.addcmul(self.state["theta"], lr["eta_t"] * hs, e_theta.unsqueeze(1))
         self.state["A"] = torch.addcmul(self.state["A"], (lr["eta_a"] * hs * gain.view(-1, 1, 1)).unsqueeze(-1), outer)
-        return {"v1": v1, "x1": x1, "moves": torch.full_like(dv2, 2.0)}  # robot moves: coarse + fine
+        return {"v1": v1, "x1": x1, "moves": torch.full_like(gain, 2.0)}  # robot moves: coarse + fine
 
     @torch.no_grad()
     def adapt(self, u: torch.Tensor, result, plant: UnitPlant, criterion=None, theta_current=None) -> None:

@@ -190,8 +190,9 @@ class RedundantSOM(SubclusterSOM):
         if self.min_moves > 0:  # only sub-clusters whose Jacobian has seen enough moves compete
             trained = mask & (self.state["moves"][idx, mu] >= self.min_moves)
             mask = torch.where(trained.any(-1, keepdim=True), trained, mask)
+        v_anchor = self.state["v"][idx, mu]  # [S, T, C, 4]
         if self.anchor_radius > 0 and self.anchor:  # the linearisation is good near its anchor only
-            d = (u.unsqueeze(-2) - self.state["v"][idx, mu]).norm(dim=-1)  # [S, T, C]
+            d = (u.unsqueeze(-2) - v_anchor).norm(dim=-1)  # [S, T, C]
             nearest = torch.where(mask, d, torch.full_like(d, float("inf"))).amin(-1, keepdim=True)
             mask = mask & (d <= nearest + self.anchor_radius)
         if self.max_cond_ratio > 0:  # only well-conditioned Jacobians compete: cond <= ratio x the best
@@ -199,7 +200,7 @@ class RedundantSOM(SubclusterSOM):
             mask = mask & (c.cond <= self.max_cond_ratio * best)
         offset = c.theta0 - c.theta_centre
         if self.anchor:  # Eq. (23) around the anchor v^j instead of w_mu
-            offset = _mv(c.A, u.unsqueeze(-2) - self.state["v"][idx, mu])
+            offset = _mv(c.A, u.unsqueeze(-2) - v_anchor)
         theta0 = c.theta_centre + offset
         if self.limit_aware:
             inside = mask & (theta0.abs() <= 1).all(-1)

@@ -13,9 +13,8 @@ import torch
 from ..criteria import Candidates, Criterion, choose, condition_number
 from ..errors import ConfigError
 from ..lattice import Lattice, Schedules
-from .base import Learner, UnitPlant, per_seed, uniform
+from .base import Learner, UnitPlant, broyden_update, per_seed, uniform
 
-EPS_DV2 = 1e-12  # Eq. (26) guard: no Jacobian step when the fine move was not seen to move
 A_INIT = ("nearest", "random")
 
 
@@ -168,14 +167,8 @@ class SubclusterSOM(Learner):
         return 0.0
 
     def learn_jacobians(self, bank, live, theta0, v0, theta1, v1, lr) -> None:
-        """Eqs. (25)-(26) from the fine move, guarded where ||dv||^2 is tiny."""
-        A = bank["A"]
-        dv = v1 - v0
-        dtheta = theta1 - theta0
-        dv2 = dv.square().sum(-1)  # [S, C]
-        gain = torch.where(live & (dv2 > EPS_DV2), lr["eta_a"] / dv2.clamp_min(EPS_DV2), torch.zeros_like(dv2))
-        err = gain.unsqueeze(-1) * (dtheta - _mv(A, dv))  # [S, C, 6]
-        bank["A"] = torch.addcmul(A, err.unsqueeze(-1), dv.unsqueeze(-2))
+        """Eqs. (25)-(26) from the fine move of every live sub-cluster, guarded where ||dv||^2 is tiny."""
+        bank["A"] = broyden_update(bank["A"], theta1 - theta0, v1 - v0, rate=lr["eta_a"] * live)
 
     # ------------------------------------------------------------------ solving, §4.3-4.5
     def cond(self) -> torch.Tensor:
@@ -204,7 +197,7 @@ class SubclusterSOM(Learner):
 
     def query(self, u: torch.Tensor, criterion: Criterion = "la", theta_current: Optional[torch.Tensor] = None):
         """Eq. (27): the chosen sub-cluster beta's coarse output and its A (for Eq. (28))."""
-        c, mu = self.candidates(u, theta_current)
+        c, _ = self.candidates(u, theta_current)
         beta = choose(c, criterion)  # [S, T]
         return self.pick(c.theta0, beta), self.pick(c.A, beta)
 
@@ -264,14 +257,10 @@ class SubclusterSOM(Learner):
             return
         c, mu = self.candidates(u, theta_current)
         beta = choose(c, criterion)  # [S, T]
-        dtheta = result.theta[1] - result.theta[0]
-        dv = result.v[1] - result.v[0]
-        dv2 = dv.square().sum(-1)
         idx = self.seeds.view(-1, 1)
-        A = self.state["A"][idx, mu, beta]  # [S, T, 6, 4]
         eta_a = self.schedules.pairs["eta_a"][1]  # the final rate of Eq. (16)
-        gain = torch.where(dv2 > EPS_DV2, eta_a / dv2.clamp_min(EPS_DV2), torch.zeros_like(dv2))
-        self.state["A"][idx, mu, beta] = A + gain[..., None, None] * (dtheta - _mv(A, dv)).unsqueeze(-1) * dv.unsqueeze(-2)
+        self.state["A"][idx, mu, beta] = broyden_update(self.state["A"][idx, mu, beta], result.theta[1] - result.theta[0],
+                                                        result.v[1] - result.v[0], rate=eta_a)
         self._cond = None
 
     def subcluster_counts(self) -> torch.Tensor:
