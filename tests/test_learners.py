@@ -202,6 +202,42 @@ def test_ksom_matches_per_neuron_reference(plant, data40, limiter):
         assert ref_plant.n_clamped > 0, "the limiter never acted: the limiter case is not exercised"
 
 
+def test_ksom_window_matches_full_neighbourhood(plant, data40):
+    """Late in training a step reads and updates only the neurons the winner reaches with
+    h >= H_MIN (the window); the result equals the per-neuron reference over the whole lattice."""
+    u, th = data40
+    N, sides = u.shape[1], (4, 4, 4)
+    sched = dict(SCHED, sigma=[0.6, 0.05])
+    learner = KSOM(Lattice(sides), 2, Schedules(sched, N, "exponential"), a_init_scale=0.5, dtype=F64)
+    learner.init_state([torch.Generator().manual_seed(7), torch.Generator().manual_seed(8)])
+    init = {k: _np(v).copy() for k, v in learner.state.items()}
+    up = UnitPlant(plant, limiter=True)
+    sizes = []
+    for t in range(N):  # one step at a time, recording the window each step used
+        learner.train_step(torch.tensor(float(t), dtype=F64), u.expand(2, -1, -1)[:, t], th.expand(2, -1, -1)[:, t], up)
+        sizes.append(64 if learner.window is None else learner.window.shape[0])
+    assert sizes[0] == 64 and sizes[-1] == 1 and any(1 < n < 64 for n in sizes), sizes
+    for s in range(2):
+        w, theta, A = ksom_reference(init["w"][s], init["theta"][s], init["A"][s], _np(u[0]), sides, sched, N, NpPlant(up))
+        assert _maxdiff(_np(learner.state["w"][s]), w) <= TOL
+        assert _maxdiff(_np(learner.state["theta"][s]), theta) <= TOL
+        assert _maxdiff(_np(learner.state["A"][s]), A) <= TOL
+
+
+def test_lattice_window_counts():
+    """Offsets within sqrt(2 sigma^2 ln(1/h_min)) of the winner, clipped to the lattice's extent."""
+    lat = Lattice((7, 7, 7))
+    h_min = 1e-16
+    for sigma, expected in ((0.1, 1), (0.15, 7), (0.2, 19), (0.25, 27 + 6)):
+        assert lat.window(sigma, h_min).shape[0] == expected, sigma
+    index, inside, d2 = lat.neighbours(torch.tensor([0, 171]), lat.window(0.2, h_min))  # a corner, the centre
+    assert int(inside[0].sum()) == 7 and int(inside[1].sum()) == 19
+    assert torch.equal(index[0][~inside[0]], torch.zeros(12, dtype=torch.long))  # masked: the winner itself
+    h = torch.exp(-d2 / (2 * 0.2 ** 2)) * inside[1]
+    full = lat.neighbourhood(torch.tensor(171), 0.2)
+    assert torch.allclose(full[index[1]], h, rtol=0, atol=1e-7) and abs(full.sum() - h.sum()) < 1e-15
+
+
 def test_ksom_limiter_changes_result(plant, data40):
     u, th = data40
     out = []

@@ -43,6 +43,8 @@ def _sc_cfg(**over):
     cfg.max_cond_ratio = 0.0
     cfg.anchor_radius = 0.0
     cfg.broyden = False
+    cfg.probe = 0
+    cfg.restarts = 0
     for k, v in over.items():
         cfg[k] = v
     return cfg
@@ -663,3 +665,72 @@ def test_online_anchor_rule_moves_similar_anchors_by_the_coarse_error(plant, tra
         torch.testing.assert_close(delta, 0.5 * e[s, 0], rtol=0, atol=1e-9)
     assert bool(moved.any())
     lr.state["v"] = before
+
+
+# ------------------------------------------------------------------------------------ 10. stalled reaches
+def test_ranked_orders_candidates_by_the_criterion():
+    lr = _hand_sc(min_moves=0, limit_aware=False)
+    tc = torch.tensor([[[0.0, -0.5, 0, 0, 0, 0]]], dtype=F64)  # on slot 1's centre
+    theta0, A, valid = lr.ranked(U_HAND, "la", tc, 4)
+    c, _ = lr.candidates(U_HAND, tc)
+    # lazy arm distances from tc: slot 1 = 0, slot 2 = ||(-0.2, 0.8, 0, 0, 0.4)|| = 0.92, slot 0 = 0.96
+    for rank, slot in enumerate((1, 2, 0)):
+        torch.testing.assert_close(theta0[rank, 0, 0], c.theta0[0, 0, slot], rtol=0, atol=0)
+        torch.testing.assert_close(A[rank, 0, 0], c.A[0, 0, slot], rtol=0, atol=0)
+    assert valid[:, 0, 0].tolist() == [True, True, True, False]  # 3 live candidates, the 4th rank is padding
+    torch.testing.assert_close(lr.query(U_HAND, "la", tc)[0], theta0[0])
+
+
+def test_probe_jacobian_matches_autograd(plant):
+    from vmc_torch.learners.base import probe_jacobian
+    up = UnitPlant(plant, limiter=False)
+    g = torch.Generator().manual_seed(5)
+    theta = (torch.rand(7, 6, generator=g, dtype=F64) * 2 - 1) * 0.9
+    theta[0, 2] = 0.999995  # next to a limit: that joint is probed inwards
+    v, _ = up.observe(theta)
+    J = probe_jacobian(up, theta, v, 1e-6)  # [7, 4, 6]
+    J_true = torch.stack([torch.func.jacrev(lambda t: up.observe(t)[0])(t) for t in theta])
+    torch.testing.assert_close(J, J_true, rtol=0, atol=1e-4 * float(J_true.abs().max()))
+
+
+def test_probe_and_restart_rescue_stalled_reaches(plant):
+    """The hand-made neuron with useless Jacobians (A = 0: every fine step stands still) and anchors
+    where its centres are seen; targets just off the chosen centre (MA: slot 1). Every reach stalls
+    after its first fine step: with probe=1 the second fine step is the Newton step of the measured
+    J (6 extra moves); with restarts=1 and no probe, it is the coarse output of the criterion's
+    second candidate (slot 2), and the second stall moves nowhere (no third restart allowed)."""
+    up = UnitPlant(plant, limiter=True)
+    g = torch.Generator().manual_seed(11)
+
+    def hand(**kw):
+        lr = _hand_sc(min_moves=0, limit_aware=True, backtracks=0, broyden=False, stall_px=0.0, **kw)
+        lr.state["A"].zero_()
+        lr.state["v"][0, 3, :3] = up.observe(lr.state["theta"][0, 3, :3])[0]
+        lr._cond = None
+        return lr
+
+    lr = hand()
+    centre = lr.state["theta"][0, 3, 1]
+    u = up.observe(centre + 0.005 * torch.randn(1, 20, 6, generator=g, dtype=F64))[0]  # [1, 20, 4]
+    still = lr.reach(u, up, "ma", None, fine_steps=3)
+    err0 = _image_err(still, u)[:, 0]
+    torch.testing.assert_close(still.theta[:, 0], centre.expand(4, 20, 6), rtol=0, atol=0)  # never moves
+    res = hand(probe=1, probe_step=1e-5).reach(u, up, "ma", None, fine_steps=3)
+    err = _image_err(res, u)[:, 0]
+    torch.testing.assert_close(err[:2], err0[:2])  # coarse and first fine step: the network's own
+    assert float((err[2] / err[1]).max()) < 0.05  # a Newton step on the measured J
+    assert torch.equal(res.moves[0], torch.full((20,), 4.0 + 6, dtype=F64))  # 6 probes each, once
+    assert float(res.theta.abs().max()) <= 1.0 and not bool(res.outside.any())
+    lr = hand(restarts=1)
+    res = lr.reach(u, up, "ma", None, fine_steps=3)
+    second = lr.state["theta"][0, 3, 2]  # MA's next: ||(-0.2, 0.3, 0, 0, 0.4)|| = 0.54 after slot 1's 0.5
+    torch.testing.assert_close(res.theta[1, 0], centre.expand(20, 6), rtol=0, atol=0)
+    torch.testing.assert_close(res.theta[2:, 0], second.expand(2, 20, 6), rtol=0, atol=1e-12)
+    assert torch.equal(res.moves[0], torch.full((20,), 4.0, dtype=F64))  # a restart is one move
+
+
+@pytest.mark.parametrize("option,value", [("restarts", -1), ("stall_ratio", 0.0), ("stall_ratio", 1.5),
+                                          ("stall_px", -1.0), ("probe", -1), ("probe_step", 0.0)])
+def test_bad_stall_options_raise_config_error(option, value):
+    with pytest.raises(ConfigError, match=f"model.{option}"):
+        RedundantSOM(Lattice((2, 2, 2)), 1, Schedules(SCHED, 10), dtype=F64, **{option: value})

@@ -161,3 +161,18 @@ def test_bad_csv_targets_are_refused(tiny_run, tmp_path, content, needle):
     proc = run("vmc_torch.evaluate", [f"checkpoint={out / 'checkpoint.safetensors'}", "task=csv",
                                       f"task.path={path}", f"hydra.run.dir={tmp_path}"], tmp_path)
     assert _assert_one_line_error(proc, needle).startswith("error:")
+
+
+def test_evaluate_changes_test_time_options(tiny_run, tmp_path):
+    """reach.<option> changes sc's test-time behaviour on a trained checkpoint: with backtracking
+    off every reach makes exactly coarse + fine_steps moves; the override is recorded."""
+    out, _ = tiny_run
+    ck = f"checkpoint={out / 'checkpoint.safetensors'}"
+    proc = run("vmc_torch.evaluate", [ck, "n_test=200", "fine_steps=3", "reach.backtracks=0", "reach.probe=0",
+                                      "reach.restarts=0", f"hydra.run.dir={tmp_path}"], tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    r = json.loads((tmp_path / "results.json").read_text())
+    assert r["reach"] == {"backtracks": 0, "probe": 0, "restarts": 0}
+    assert all(v["robot_moves_per_query"] == 4.0 for v in r["tasks"]["isolated"].values())
+    proc = run("vmc_torch.evaluate", [ck, "reach.probe=-1", f"hydra.run.dir={tmp_path}"], tmp_path)
+    assert _assert_one_line_error(proc, "model.probe").startswith("error:")

@@ -78,6 +78,11 @@ class ModelConf:
     online_anchor_eta: float = 0.5  # online learning: anchors learn the plant's bias from coarse errors (0: off)
     online_anchor_sigma: float = 1.5  # ... over the lattice neighbours, exp(-d^2 / sigma^2)
     max_cond_ratio: float = 2.0  # test time: only A with cond <= ratio x the neuron's best compete (0: off)
+    probe: int = 3  # test time: a stalled reach measures the image Jacobian by joint probes, up to n times
+    probe_step: float = 0.01  # ... each probe moves one joint this far (normalised)
+    restarts: int = 2  # test time: then it moves to the criterion's next candidate, up to n times
+    stall_ratio: float = 0.5  # stalled: a fine step kept more than this fraction of the image error
+    stall_px: float = 0.3  # ... and left more than this (px); keep it above the sensor noise floor
 
 
 @dataclass
@@ -129,6 +134,23 @@ class TaskConf:
 
 
 @dataclass
+class ReachConf:
+    """Test-time options of `model=sc` to change on a trained checkpoint (None: as trained)."""
+
+    min_moves: Optional[int] = None
+    anchor_radius: Optional[float] = None
+    max_cond_ratio: Optional[float] = None
+    backtracks: Optional[int] = None
+    limit_aware: Optional[bool] = None
+    broyden: Optional[bool] = None
+    probe: Optional[int] = None
+    probe_step: Optional[float] = None
+    restarts: Optional[int] = None
+    stall_ratio: Optional[float] = None
+    stall_px: Optional[float] = None
+
+
+@dataclass
 class EvaluateApp:
     """`python -m vmc_torch.evaluate checkpoint=PATH task=...`."""
 
@@ -141,6 +163,7 @@ class EvaluateApp:
     neighbourhood: bool = True  # trajectories: Eqs. (32)-(33) over similar sub-clusters (§4.5)
     sigma: float = 1.0  # h_gamma spread of Eq. (33), lattice units
     limiter: Optional[bool] = None  # default: as trained
+    reach: ReachConf = field(default_factory=ReachConf)  # sc's test-time options (default: as trained)
     n_test: int = 20_000
     seed: int = 12345
     chunk: int = 8192

@@ -1,5 +1,6 @@
 """`python -m vmc_torch.evaluate checkpoint=PATH task=isolated|line|ellipse|csv [criterion=la|ma|mc]
-[fine_steps=INT] [online=true|false] [neighbourhood=true|false] [task.path=FILE.csv]`
+[fine_steps=INT] [online=true|false] [neighbourhood=true|false] [task.path=FILE.csv]
+[reach.<option>=VALUE]` (sc's test-time options, e.g. reach.probe=0; see config.ReachConf)
 
 Loads a checkpoint (the plant and learner are rebuilt from the config stored in it), runs the
 task, writes results.json (DESIGN.md schema) and, for trajectories, trajectory_<task>_<crit>.csv.
@@ -10,6 +11,7 @@ import csv
 import json
 import time
 from pathlib import Path
+from typing import Dict, Optional
 
 import torch
 from omegaconf import OmegaConf
@@ -18,7 +20,7 @@ from omegaconf.errors import OmegaConfBaseException
 from . import checkpoint
 from .cli import entry_point, start_run
 from .config import TrainApp, validate_evaluate_app
-from .errors import CheckpointError
+from .errors import CheckpointError, ConfigError
 from .learners import UnitPlant
 from .metrics import concat_targets, criterion_report, reach_errors
 from .tasks import csv_points, ellipse_points, isolated_targets, line_points, run_isolated
@@ -29,11 +31,18 @@ TRAJECTORIES = {"line": lambda cfg, plant: line_points(cfg.task.n_points or 600)
                 "csv": lambda cfg, plant: csv_points(cfg.task.path, plant)}
 
 
-def load_learner(path: str, device, dtype):
+def load_learner(path: str, device, dtype, reach: Optional[Dict] = None):
+    """The learner, plant and training config of a checkpoint; `reach` {option: value} changes
+    sc's test-time options (ReachConf) from what it was trained with."""
     tensors, meta = checkpoint.load(path)
     try:
         # onto the schema, so a checkpoint from before a new option gets that option's default
         train_cfg = OmegaConf.merge(OmegaConf.structured(TrainApp), meta["config"])
+        if reach:
+            if train_cfg.model.name != "sc":
+                raise ConfigError(f"reach.{next(iter(reach))} is a test-time option of model=sc; "
+                                  f"this checkpoint is model={train_cfg.model.name}")
+            train_cfg.model = OmegaConf.merge(train_cfg.model, reach)
         plant = build_plant(train_cfg, device, dtype)
         learner = build_learner(train_cfg.model, meta["n_seeds"], train_cfg.data.n_train, plant.n_joints, device, dtype)
     except (KeyError, TypeError, ValueError, OmegaConfBaseException) as err:
@@ -87,7 +96,8 @@ def write_trajectory(path: Path, points, errors, theta, plant, seeds) -> None:
 def main(cfg) -> None:
     validate_evaluate_app(cfg)
     device, dtype, run_dir = start_run(cfg)
-    learner, plant, train_cfg, meta = load_learner(cfg.checkpoint, device, dtype)
+    reach = {k: v for k, v in OmegaConf.to_container(cfg.reach).items() if v is not None}
+    learner, plant, train_cfg, meta = load_learner(cfg.checkpoint, device, dtype, reach)
     limiter = train_cfg.model.limiter if cfg.limiter is None else cfg.limiter
     uplant = UnitPlant(plant, limiter=limiter, generator=torch.Generator(device=device).manual_seed(cfg.seed))
     criteria = [cfg.criterion] if cfg.criterion else list(train_cfg.eval.criteria)
@@ -103,7 +113,7 @@ def main(cfg) -> None:
         points = TRAJECTORIES[name](cfg, plant)
         for c in criteria:
             if cfg.online:  # each criterion starts from the trained network
-                learner, *_ = load_learner(cfg.checkpoint, device, dtype)
+                learner, *_ = load_learner(cfg.checkpoint, device, dtype, reach)
             errors, theta = track(learner, uplant, points, c, cfg.fine_steps, cfg.online, cfg.neighbourhood,
                                   cfg.sigma)
             report[c] = criterion_report(errors, cfg.report_step)
@@ -112,7 +122,7 @@ def main(cfg) -> None:
             write_trajectory(run_dir / f"trajectory_{name}_{c}.csv", points, errors, theta, plant, meta["seeds"])
     results = {"model": meta["model"], "n_seeds": meta["n_seeds"], "seeds": meta["seeds"],
                "n_train": meta["step"], "device": str(device), "checkpoint": str(cfg.checkpoint),
-               "online": bool(cfg.online), "neighbourhood": bool(cfg.neighbourhood),
+               "online": bool(cfg.online), "neighbourhood": bool(cfg.neighbourhood), "reach": reach,
                "eval_seconds": time.perf_counter() - t0, "tasks": {name: report}}
     (run_dir / "results.json").write_text(json.dumps(results, indent=2))
     print_table(report, run_dir, name, tensorboard=False)

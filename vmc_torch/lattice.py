@@ -46,6 +46,24 @@ class Lattice:
         denom = (2.0 if two_sigma2 else 1.0) * sigma.square()
         return torch.exp(-d2 / denom.unsqueeze(-1) if denom.dim() else -d2 / denom)
 
+    def window(self, sigma: float, h_min: float) -> torch.Tensor:
+        """The lattice offsets o [W, 3] (long) with exp(-||o||^2 / (2 sigma^2)) >= h_min: the only
+        neurons a winner's neighbourhood reaches with a weight above h_min (host-side, once per chunk)."""
+        reach2 = 2.0 * sigma * sigma * math.log(1.0 / h_min)
+        axes = [torch.arange(-min(s - 1, int(math.sqrt(reach2))), min(s - 1, int(math.sqrt(reach2))) + 1)
+                for s in self.sides]
+        offsets = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 3)
+        return offsets[offsets.square().sum(-1) <= reach2].to(self.coords.device)
+
+    def neighbours(self, winner: torch.Tensor, offsets: torch.Tensor):
+        """The neurons at winner + offsets: (index [..., W] long, inside [..., W] bool, d2 [W]).
+        Offsets that leave the lattice point at the winner itself with inside=False (mask them)."""
+        side = torch.tensor(self.sides, device=winner.device)
+        at = self.coords[winner].long().unsqueeze(-2) + offsets  # [..., W, 3]
+        inside = ((at >= 0) & (at < side)).all(-1)
+        index = (at[..., 0] * side[1] + at[..., 1]) * side[2] + at[..., 2]
+        return torch.where(inside, index, winner.unsqueeze(-1)), inside, offsets.square().sum(-1).to(self.coords)
+
 
 # ---------------------------------------------------------------------------------------- schedules
 def exponential(init: float, final: float, t, t_max: float):

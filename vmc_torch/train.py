@@ -42,7 +42,9 @@ def build_learner(model_cfg, n_seeds: int, n_train: int, n_joints: int, device, 
         kwargs.update(anchor=m.anchor, jacobian=m.jacobian, forget=m.forget, ridge=m.ridge, explore=m.explore,
                       min_moves=m.min_moves, backtracks=m.backtracks, limit_aware=m.limit_aware,
                       max_cond_ratio=m.max_cond_ratio, broyden=m.broyden, anchor_radius=m.anchor_radius,
-                      online_anchor_eta=m.online_anchor_eta, online_anchor_sigma=m.online_anchor_sigma)
+                      online_anchor_eta=m.online_anchor_eta, online_anchor_sigma=m.online_anchor_sigma,
+                      restarts=m.restarts, stall_ratio=m.stall_ratio, stall_px=m.stall_px,
+                      probe=m.probe, probe_step=m.probe_step)
     return cls(lattice, n_seeds, schedules, **kwargs)
 
 

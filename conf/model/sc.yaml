@@ -26,3 +26,8 @@ max_cond_ratio: 2.0
 online_anchor_eta: 0.5   # online=true only: anchors learn the deployed plant's bias
 online_anchor_sigma: 1.5
 broyden: true
+probe: 3           # a stalled reach (a fine step kept > stall_ratio of an error > stall_px)
+probe_step: 0.01   # measures the image Jacobian by one move of each joint (normalised step),
+restarts: 2        # then moves to the criterion's next candidate
+stall_ratio: 0.5
+stall_px: 0.3      # px: keep it above the sensor noise floor

@@ -66,6 +66,9 @@ class Learner:
     limit_aware = False  # scale fine steps to stay inside the limits (sc)
     backtracks = 0  # halvings of a fine step that made the image error worse (sc)
     broyden = False  # update the reach's own copy of A from each fine move it makes (sc)
+    restarts = 0  # moves to the criterion's next candidate when a reach stalls (sc; needs `ranked`)
+    probe = 0  # times a stalled reach may measure the image Jacobian by joint probes (sc)
+    probe_step = 0.01  # the probes' joint step (normalised)
 
     def __init__(self, lattice: Lattice, n_seeds: int, schedules: Schedules, n_joints: int = 6,
                  device="cpu", dtype=torch.float32):
@@ -82,7 +85,7 @@ class Learner:
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> Dict[str, torch.Tensor]:
-        return dict(self.state)
+        return {k: v.clone() for k, v in self.state.items()}  # a snapshot: steps may update in place
 
     def load_state_dict(self, state: Dict[str, torch.Tensor]) -> None:
         expected = self.state_shapes()
@@ -93,8 +96,8 @@ class Learner:
             if len(got) != len(shape) or any(e is not None and e != g for e, g in zip(shape, got)):
                 raise CheckpointError(f"checkpoint tensor {key!r} has shape {list(got)}, expected "
                                       f"{[e if e is not None else '*' for e in shape]} for this {self.name} learner")
-        self.state = {k: state[k].to(device=self.device, dtype=self.dtype if state[k].is_floating_point() else None)
-                      for k in expected}
+        self.state = {k: state[k].to(device=self.device, dtype=self.dtype if state[k].is_floating_point() else None,
+                                     copy=True) for k in expected}  # own copies: steps may update in place
 
     def state_shapes(self) -> Dict[str, tuple]:
         raise NotImplementedError
@@ -118,8 +121,9 @@ class Learner:
         return self.state[key][idx, mu]
 
     # ------------------------------------------------------------------ training
-    def steps_until_check(self, remaining: int) -> int:
-        """How many steps can run before the next host-side check (bank capacity).  Default: all."""
+    def steps_until_check(self, t: int, remaining: int) -> int:
+        """How many steps from step t can run before the next host-side check (bank capacity,
+        neighbourhood window).  Default: all."""
         return remaining
 
     @torch.no_grad()
@@ -143,7 +147,7 @@ class Learner:
         t, next_check = 0, 0
         while t < N:
             if t == next_check:
-                next_check = t + max(1, self.steps_until_check(N - t))
+                next_check = t + max(1, self.steps_until_check(t + t_offset, N - t))
             u_t = u_train[:, t]
             stats = self.step(torch.tensor(float(t + t_offset), device=self.device, dtype=self.dtype),
                              u_t, theta_train[:, t], plant, **{k: v[:, t] for k, v in streams.items()})
@@ -169,7 +173,7 @@ class Learner:
     @torch.no_grad()
     def train_step(self, t, u_t, theta_t, plant: UnitPlant, **streams) -> Dict[str, torch.Tensor]:
         """One training step on its own: the host-side checks `fit` makes once per chunk, then `step`."""
-        self.steps_until_check(1)
+        self.steps_until_check(int(t), 1)
         return self.step(torch.as_tensor(t, device=self.device, dtype=self.dtype), u_t, theta_t, plant, **streams)
 
     def draw_streams(self, n: int, generator: torch.Generator) -> Dict[str, torch.Tensor]:
@@ -198,27 +202,53 @@ class Learner:
         """
         if fine_steps < 0:
             raise ConfigError(f"fine_steps must be >= 0, got {fine_steps}")
-        theta0, A = (query or self.query)(u, criterion, theta_current)
+        restarts = self.restarts if query is None else 0
+        watch = bool(restarts or self.probe)  # look for stalled reaches
+        if restarts:  # the criterion's next candidates, for reaches that stall (sc)
+            alt_theta0, alt_A, alt_valid = self.ranked(u, criterion, theta_current, restarts + 1)
+            theta0, A = alt_theta0[0], alt_A[0]
+            used = torch.zeros(u.shape[:-1], device=u.device, dtype=torch.long)  # [S, T] candidates left behind
+        else:
+            theta0, A = (query or self.query)(u, criterion, theta_current)
+        if watch:
+            stalled = torch.zeros(u.shape[:-1], device=u.device, dtype=torch.bool)
+            probed = torch.zeros(u.shape[:-1], device=u.device, dtype=torch.long)  # [S, T] probes made
+            u_half = plant.norm.u_half.to(u)
         thetas, vs, xs, outs = [], [], [], []
         theta, outside = plant.command(theta0)
         v, x = plant.observe(theta)
         moves = torch.ones(theta.shape[:-1], device=theta.device, dtype=theta.dtype)
         for k in range(fine_steps + 1):
             if k > 0:
+                if self.probe:  # a stalled reach measures the image Jacobian where it is (keeps the branch)
+                    first = stalled & (probed < self.probe)
+                    J = probe_jacobian(plant, theta, v, self.probe_step)  # [S, T, 4, 6]
+                    free = (theta.abs() < 1 - 1e-6).to(J)  # a joint on its limit cannot help
+                    A = torch.where(first[..., None, None], position_pinv(J * free.unsqueeze(-2)), A)
+                    moves = moves + first * theta.shape[-1]
+                    probed, stalled = probed + first, stalled & ~first
                 step = (A @ (u - v).unsqueeze(-1)).squeeze(-1)  # Eq. (28)
                 if self.limit_aware:
                     step = free_step(theta, step)
                     step = step * step_into_limits(theta, step).unsqueeze(-1)
+                restart = torch.zeros_like(outside)
+                if restarts:  # a stalled reach moves to the next candidate's coarse output instead
+                    nxt = (used + 1).clamp(max=restarts).unsqueeze(0)
+                    restart = stalled & (used < restarts) & alt_valid.gather(0, nxt).squeeze(0)
+                    pick = restart.unsqueeze(-1)
+                    step = torch.where(pick, _take(alt_theta0, nxt) - theta, step)
+                    A = torch.where(pick.unsqueeze(-1), _take(alt_A, nxt), A)
+                    used = used + restart
                 new, outside = plant.command(theta + step)
                 v_new, x_new = plant.observe(new)
                 tried, v_tried = new, v_new  # the last move tried: what Broyden learns from
                 if self.backtracks:
                     # a fine step that made the image error worse is halved (fixed count, masked: a
                     # real arm moves only where `worse`); one still worse after the last halving is
-                    # undone (the arm goes back to where it was, one more move)
+                    # undone (the arm goes back to where it was, one more move). A restart is kept.
                     err = (u - v).norm(dim=-1)
                     for b in range(self.backtracks + 1):
-                        worse = (u - v_new).norm(dim=-1) > err
+                        worse = ((u - v_new).norm(dim=-1) > err) & ~restart
                         moves = moves + worse
                         pick = worse.unsqueeze(-1)
                         if b == self.backtracks:
@@ -232,7 +262,10 @@ class Learner:
                         new, v_new, x_new = torch.where(pick, half, new), torch.where(pick, v_half, v_new), torch.where(pick, x_half, x_new)
                         outside = torch.where(worse, half_out, outside)
                 if self.broyden:  # learn from the move just tried, kept or undone (Broyden's secant update)
-                    A = broyden_update(A, tried - theta, v_tried - v)
+                    A = torch.where(restart[..., None, None], A, broyden_update(A, tried - theta, v_tried - v))
+                if watch:  # stalled: this fine step kept more than stall_ratio of an error above stall_px
+                    err_px, new_px = ((u - v) * u_half).norm(dim=-1), ((u - v_new) * u_half).norm(dim=-1)
+                    stalled = ~restart & (new_px > self.stall_ratio * err_px) & (new_px > self.stall_px)
                 theta, v, x = new, v_new, x_new
                 moves = moves + 1
             thetas.append(theta)
@@ -240,6 +273,37 @@ class Learner:
             xs.append(x)
             outs.append(outside)
         return ReachResult(torch.stack(thetas), torch.stack(vs), torch.stack(xs), torch.stack(outs), moves)
+
+
+def probe_jacobian(plant: UnitPlant, theta: torch.Tensor, v: torch.Tensor, delta: float) -> torch.Tensor:
+    """The image Jacobian du/dtheta [..., 4, n] at theta [..., n] (seen at v [..., 4]) by one
+    small move of each joint in turn (n robot moves), each towards the inside of its range."""
+    n = theta.shape[-1]
+    sign = torch.where(theta > 0, -1.0, 1.0).to(theta)
+    cols = []
+    for i in range(n):
+        d = delta * sign[..., i]
+        moved = theta.clone()
+        moved[..., i] = moved[..., i] + d
+        v_i, _ = plant.observe(moved)
+        cols.append((v_i - v) / d.unsqueeze(-1))
+    return torch.stack(cols, dim=-1)
+
+
+def position_pinv(J: torch.Tensor, rtol: float = 1e-6) -> torch.Tensor:
+    """Pseudo-inverse [..., n, 4] of an image Jacobian J [..., 4, n] truncated to rank 3: the two
+    images see one 3-D point, so J's fourth singular value is measurement error (inverting it
+    would send the arm far off along a direction the images cannot follow); singular values below
+    rtol x the largest (joints masked out) are dropped too."""
+    U, sv, Vh = torch.linalg.svd(J, full_matrices=False)
+    keep = (torch.arange(sv.shape[-1], device=J.device) < 3) & (sv > rtol * sv[..., :1])
+    inv = torch.where(keep, 1.0 / sv.clamp_min(torch.finfo(J.dtype).tiny), torch.zeros_like(sv))
+    return Vh.transpose(-1, -2) @ (inv.unsqueeze(-1) * U.transpose(-1, -2))
+
+
+def _take(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """x [n, S, T, ...] at index [1, S, T] along the first axis -> [S, T, ...]."""
+    return torch.take_along_dim(x, index.view(*index.shape, *([1] * (x.dim() - 3))), dim=0).squeeze(0)
 
 
 EPS_DV2 = 1e-12  # Eqs. (12), (26) guard: no Jacobian step from a move that was not seen to move

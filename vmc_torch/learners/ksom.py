@@ -16,6 +16,12 @@ from .base import Learner, UnitPlant, per_seed, secant_gain, uniform
 
 
 
+# A neighbourhood weight below H_MIN changes no float32 parameter (its ulp is ~1e-7 relative), so a
+# step reads and updates only the neurons the winner reaches with h >= H_MIN (Eqs. 7, 11-15)
+H_MIN = 1e-16
+WINDOW_CHUNK = 1000  # steps between window choices (a host-side check)
+
+
 class KSOM(Learner):
     """State: w [S, L, 4], theta [S, L, 6], A [S, L, 6, 4] (normalised units)."""
 
@@ -25,6 +31,7 @@ class KSOM(Learner):
                  a_init_scale: float = 0.1, device="cpu", dtype=torch.float32):
         super().__init__(lattice, n_seeds, schedules, n_joints, device, dtype)
         self.a_init_scale = a_init_scale
+        self.window: Optional[torch.Tensor] = None  # lattice offsets [W, 3] a step reaches; None: all
 
     def state_shapes(self):
         S, L, n = self.n_seeds, self.lattice.size, self.n_joints
@@ -40,9 +47,12 @@ class KSOM(Learner):
             "A": per_seed(lambda g: uniform((L, n, 4), g, -a, a, dev, dt), generators),
         }
 
-    def blend(self, h: torch.Tensor):
-        """Neighbourhood averages for h [S, T, L]: (sum h (theta - A w) / s [S, T, 6], sum h A / s [S, T, 6, 4])."""
-        theta, A, w = self.state["theta"], self.state["A"], self.state["w"]
+    def blend(self, h: torch.Tensor, w=None, theta=None, A=None):
+        """Neighbourhood averages for h [S, T, L]: (sum h (theta - A w) / s [S, T, 6], sum h A / s [S, T, 6, 4]).
+        w, theta, A default to the whole state; a step passes the neurons of its window instead."""
+        w = self.state["w"] if w is None else w
+        theta = self.state["theta"] if theta is None else theta
+        A = self.state["A"] if A is None else A
         S, L, n = theta.shape
         T = h.shape[1]
         s = h.sum(-1, keepdim=True)  # [S, T, 1]
@@ -56,12 +66,42 @@ class KSOM(Learner):
         A_bar = (torch.bmm(h, A.reshape(S, L, n * 4)) / s).reshape(S, T, n, 4)  # [S, T, 6, 4]
         return b, A_bar
 
+    def steps_until_check(self, t: int, remaining: int) -> int:
+        """Pick the neighbourhood window for the next chunk of steps: the neurons a winner reaches
+        with h >= H_MIN at the chunk's widest sigma, or the whole lattice while that is most of it."""
+        n = min(remaining, WINDOW_CHUNK)
+        sigma = max(float(self.schedules.law(*self.schedules.pairs["sigma"], float(t + k), self.schedules.t_max))
+                    for k in (0, n))  # the laws are monotone: the widest sigma is at an end
+        offsets = self.lattice.window(sigma, H_MIN)
+        self.window = offsets if 2 * offsets.shape[0] < self.lattice.size else None
+        return n
+
+    def _gather(self, key: str, index: Optional[torch.Tensor]) -> torch.Tensor:
+        return self.state[key] if index is None else self.state[key][self.seeds.unsqueeze(-1), index]
+
+    def _add(self, key: str, index: Optional[torch.Tensor], coeff: torch.Tensor, change: torch.Tensor) -> None:
+        """state[key][s, index] += coeff * change (index None: every neuron); masked slots carry coeff 0."""
+        if index is None:
+            self.state[key] = torch.addcmul(self.state[key], coeff, change)
+            return
+        S, L = self.state[key].shape[:2]
+        flat = self.state[key].view(S * L, *self.state[key].shape[2:])
+        flat.index_add_(0, (index + L * self.seeds.unsqueeze(-1)).reshape(-1),
+                        (coeff * change).reshape(-1, *flat.shape[1:]))
+
     def step(self, t, u_t, theta_t, plant: UnitPlant, **streams) -> Dict[str, torch.Tensor]:
-        """One sample per seed: u_t [S, 4] (theta_t is not used: the SOM learns from its own moves)."""
+        """One sample per seed: u_t [S, 4] (theta_t is not used: the SOM learns from its own moves).
+        Only the neurons of the current window (all of them early on) are read and updated."""
         lr = self.schedules.values(t)
         mu = self.winner(u_t.unsqueeze(1))[:, 0]  # Eq. (6), [S]
-        h = self.lattice.neighbourhood(mu, lr["sigma"])  # [S, L], h_gamma of Eq. (7)
-        b, A_bar = self.blend(h.unsqueeze(1))
+        if self.window is None:
+            index = None
+            h = self.lattice.neighbourhood(mu, lr["sigma"])  # [S, L], h_gamma of Eq. (7)
+        else:
+            index, inside, d2 = self.lattice.neighbours(mu, self.window)  # [S, W]
+            h = torch.exp(-d2 / (2 * lr["sigma"].square())) * inside  # the same h, on the window
+        w, theta, A = (self._gather(k, index) for k in ("w", "theta", "A"))
+        b, A_bar = self.blend(h.unsqueeze(1), w, theta, A)
         b, A_bar = b[:, 0], A_bar[:, 0]  # [S, 6], [S, 6, 4]
         mv = lambda M, v: (M @ v.unsqueeze(-1)).squeeze(-1)
         theta0, _ = plant.command(b + mv(A_bar, u_t))  # Eq. (7), coarse
@@ -70,7 +110,7 @@ class KSOM(Learner):
         v1, x1 = plant.observe(theta1)
         dv = v1 - v0  # Eq. (9)
         dtheta_out = theta1 - theta0  # Eq. (10)
-        hs = (h / h.sum(-1, keepdim=True)).unsqueeze(-1)  # h_gamma / s, [S, L, 1]
+        hs = (h / h.sum(-1, keepdim=True)).unsqueeze(-1)  # h_gamma / s, [S, L or W, 1]
         # Eq. (11): Delta theta_gamma = (h_gamma / s) e_theta, the bracket e_theta [S, 6] being the
         # same vector for every gamma
         e_theta = theta0 - (b + mv(A_bar, v0))
@@ -79,9 +119,9 @@ class KSOM(Learner):
         e_A = dtheta_out - mv(A_bar, dv)  # [S, 6]
         outer = (e_A.unsqueeze(-1) * dv.unsqueeze(-2)).unsqueeze(1)  # [S, 1, 6, 4]
         # Eqs. (13)-(15), all from the parameters before this step (one fused op per tensor)
-        self.update_weights(u_t, h, lr["eta_w"])
-        self.state["theta"] = torch.addcmul(self.state["theta"], lr["eta_t"] * hs, e_theta.unsqueeze(1))
-        self.state["A"] = torch.addcmul(self.state["A"], (lr["eta_a"] * hs * gain.view(-1, 1, 1)).unsqueeze(-1), outer)
+        self._add("w", index, lr["eta_w"] * h.unsqueeze(-1), u_t.unsqueeze(1) - w)
+        self._add("theta", index, lr["eta_t"] * hs, e_theta.unsqueeze(1))
+        self._add("A", index, (lr["eta_a"] * hs * gain.view(-1, 1, 1)).unsqueeze(-1), outer)
         return {"v1": v1, "x1": x1, "moves": torch.full_like(gain, 2.0)}  # robot moves: coarse + fine
 
     @torch.no_grad()
@@ -89,6 +129,7 @@ class KSOM(Learner):
         """Online learning while solving: the standard SOM learns from its own moves, so one more
         training step (Eqs. 7-15) on each target u [S, T, 4] at the final schedule values."""
         t = torch.tensor(self.schedules.t_max, device=self.device, dtype=self.dtype)
+        self.steps_until_check(int(self.schedules.t_max), u.shape[1])
         for k in range(u.shape[1]):
             self.step(t, u[:, k], None, plant)
 

@@ -25,6 +25,15 @@ departs from; the learner only commands the arm and looks (no model Jacobian, no
   was tried: it cost a little at one fine step and gained nothing later.)
 - online_anchor_eta (§5.2's online fine-tuning): while solving online, the anchors also learn the
   deployed plant's bias from each coarse move's error (see `adapt`); 0 turns it off.
+- probe, restarts (Eq. 28): a reach is stalled when its fine step kept more than stall_ratio of an
+  image error above stall_px. The targets that never converged (about 1 %, nearly all of the mean
+  after 5 fine steps) were pinned on a joint limit in the chosen branch (about half) or started
+  from a linearisation that does not hold where the coarse move landed. A stalled reach first
+  measures the image Jacobian J where it is, by one small move of each joint (6 robot moves), and
+  continues with A = pinv(J) over the joints not on a limit, keeping its branch (up to `probe`
+  times); after that it moves to the criterion's next candidate (its coarse output, Eq. 27)
+  instead of a fine step (up to `restarts` times). Neither acts before the second fine step, so
+  Table III's one-fine-step figure is the network's alone.
 - limit_aware (§4.4): candidates whose coarse output leaves the limits are dropped when another
   is inside; components that push a joint already on its limit outward are dropped, and what is
   left of every coarse offset and fine step is scaled (direction kept) to stay inside, so no
@@ -55,7 +64,8 @@ class RedundantSOM(SubclusterSOM):
                  ridge: float = 1e-4, explore: float = 0.02, min_moves: int = 50, backtracks: int = 3,
                  limit_aware: bool = True, max_cond_ratio: float = 0.0, broyden: bool = True,
                  anchor_radius: float = 0.0, online_anchor_eta: float = 0.0, online_anchor_sigma: float = 1.5,
-                 **kwargs):
+                 restarts: int = 0, stall_ratio: float = 0.5, stall_px: float = 0.3, probe: int = 0,
+                 probe_step: float = 0.01, **kwargs):
         super().__init__(*args, **kwargs)
         if jacobian not in JACOBIAN_RULES:
             raise ConfigError(f"model.jacobian {jacobian!r} not supported. Available: {', '.join(JACOBIAN_RULES)}")
@@ -81,6 +91,13 @@ class RedundantSOM(SubclusterSOM):
             raise ConfigError(f"model.online_anchor_eta must be >= 0 and model.online_anchor_sigma > 0, "
                               f"got {online_anchor_eta}, {online_anchor_sigma}")
         self.online_anchor_eta, self.online_anchor_sigma = float(online_anchor_eta), float(online_anchor_sigma)
+        if restarts < 0 or not 0 < stall_ratio <= 1 or not stall_px >= 0:
+            raise ConfigError(f"model.restarts must be >= 0, model.stall_ratio in (0, 1] and model.stall_px >= 0, "
+                              f"got {restarts}, {stall_ratio}, {stall_px}")
+        self.restarts, self.stall_ratio, self.stall_px = int(restarts), float(stall_ratio), float(stall_px)
+        if probe < 0 or not 0 < probe_step <= 0.5:
+            raise ConfigError(f"model.probe must be >= 0 and model.probe_step in (0, 0.5], got {probe}, {probe_step}")
+        self.probe, self.probe_step = int(probe), float(probe_step)
 
     def state_shapes(self):
         S, L, n = self.n_seeds, self.lattice.size, self.n_joints

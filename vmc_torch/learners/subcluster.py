@@ -6,6 +6,8 @@ count [S, L] (slot j is live where j < count). Cases I / II(b) / II(c) of step (
 """
 from __future__ import annotations
 
+from dataclasses import replace
+
 from typing import Dict, List, Optional
 
 import torch
@@ -74,7 +76,7 @@ class SubclusterSOM(Learner):
         self._cond = None
 
     # ------------------------------------------------------------------ capacity
-    def steps_until_check(self, remaining: int) -> int:
+    def steps_until_check(self, t: int, remaining: int) -> int:
         """A step adds at most one sub-cluster per seed, so `C - max(count)` steps are safe; grow
         the banks (x1.5) when fewer than min_headroom are left.  One host sync per check."""
         most = int(self.state["count"].max())
@@ -197,9 +199,20 @@ class SubclusterSOM(Learner):
 
     def query(self, u: torch.Tensor, criterion: Criterion = "la", theta_current: Optional[torch.Tensor] = None):
         """Eq. (27): the chosen sub-cluster beta's coarse output and its A (for Eq. (28))."""
+        theta0, A, _ = self.ranked(u, criterion, theta_current, 1)
+        return theta0[0], A[0]
+
+    def ranked(self, u: torch.Tensor, criterion: Criterion, theta_current: Optional[torch.Tensor], n: int):
+        """The criterion's n best candidates of the winner, best first: theta0 [n, S, T, 6],
+        A [n, S, T, 6, 4], valid [n, S, T] (False where the neuron has fewer live candidates)."""
         c, _ = self.candidates(u, theta_current)
-        beta = choose(c, criterion)  # [S, T]
-        return self.pick(c.theta0, beta), self.pick(c.A, beta)
+        slots = torch.arange(self.capacity, device=self.device)
+        mask, out = c.mask, []
+        for _ in range(n):
+            beta = choose(replace(c, mask=mask), criterion)  # [S, T]
+            out.append((self.pick(c.theta0, beta), self.pick(c.A, beta), mask.gather(-1, beta.unsqueeze(-1)).squeeze(-1)))
+            mask = mask & (slots != beta.unsqueeze(-1))
+        return tuple(torch.stack(x) for x in zip(*out))
 
     @staticmethod
     def pick(x: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
