@@ -2,7 +2,8 @@
 
     python scripts/table3.py RUN_DIR [RUN_DIR ...] [--step 1] [--markdown]
 
-Each RUN_DIR holds a results.json from `python -m vmc_torch.train ... n_seeds=20`.
+Each RUN_DIR holds a results.json from `python -m vmc_torch.train ... n_seeds=20` (or from
+`python -m vmc_torch.evaluate` on such a run's checkpoint).
 """
 from __future__ import annotations
 
@@ -20,6 +21,9 @@ def rows(run_dir: Path, step: int):
     model = r["model"]
     iso = r["tasks"]["isolated"]
     sub = r.get("subclusters")
+    train = Path(r.get("checkpoint", "")).parent / "results.json"  # an evaluate run: its training run
+    if sub is None and train.is_file():
+        sub = json.loads(train.read_text()).get("subclusters")
     for crit, rep in iso.items():
         if model == "ksom" and crit != "la":
             continue  # one answer per target: the criteria coincide

@@ -56,7 +56,7 @@ def resolve_dtype(name: str) -> torch.dtype:
 def start_run(cfg, n_seeds: int = 1):
     """What every entry point does first: -> (device, dtype, run directory).  Sets the torch CPU
     threads: `cfg.threads`, or with 0 one thread for up to 2 seeds (the step's tensors are small,
-    extra threads only contend) and every core for a larger batch of seeds."""
+    extra threads only contend) and every core for a larger batch of seeds; flushes denormals."""
     import os
     from pathlib import Path
 
@@ -64,4 +64,7 @@ def start_run(cfg, n_seeds: int = 1):
 
     device, dtype = resolve_device(cfg.device), resolve_dtype(cfg.dtype)
     torch.set_num_threads(cfg.threads if cfg.threads > 0 else (1 if n_seeds <= 2 else os.cpu_count() or 1))
+    # denormal floats (< 1e-38 in float32, e.g. far neighbourhood weights) are many times slower on
+    # CPUs and below any precision this project needs: flush them to zero (x86 with SSE3)
+    torch.set_flush_denormal(True)
     return device, dtype, Path(HydraConfig.get().runtime.output_dir)

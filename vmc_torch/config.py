@@ -80,7 +80,7 @@ class ModelConf:
     max_cond_ratio: float = 2.0  # test time: only A with cond <= ratio x the neuron's best compete (0: off)
     probe: int = 3  # test time: a stalled reach measures the image Jacobian by joint probes, up to n times
     probe_step: float = 0.01  # ... each probe moves one joint this far (normalised)
-    restarts: int = 2  # test time: then it moves to the criterion's next candidate, up to n times
+    restarts: int = 0  # test time: then it moves to the criterion's next candidate, up to n times
     stall_ratio: float = 0.5  # stalled: a fine step kept more than this fraction of the image error
     stall_px: float = 0.3  # ... and left more than this (px); keep it above the sensor noise floor
 

@@ -28,6 +28,6 @@ online_anchor_sigma: 1.5
 broyden: true
 probe: 3           # a stalled reach (a fine step kept > stall_ratio of an error > stall_px)
 probe_step: 0.01   # measures the image Jacobian by one move of each joint (normalised step),
-restarts: 2        # then moves to the criterion's next candidate
+restarts: 0        # then moves to the criterion's next candidate (adds nothing after probes here: README)
 stall_ratio: 0.5
 stall_px: 0.3      # px: keep it above the sensor noise floor

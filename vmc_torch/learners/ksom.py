@@ -16,8 +16,9 @@ from .base import Learner, UnitPlant, per_seed, secant_gain, uniform
 
 
 
-# A neighbourhood weight below H_MIN changes no float32 parameter (its ulp is ~1e-7 relative), so a
-# step reads and updates only the neurons the winner reaches with h >= H_MIN (Eqs. 7, 11-15)
+# A neighbourhood weight below H_MIN changes no float32 parameter (its ulp is ~1e-7 relative): a
+# step sets it to 0 and reads and updates only the neurons the winner reaches with h >= H_MIN
+# (Eqs. 7, 11-15); far neighbours would otherwise carry denormal h (exp(-d^2 / 2 sigma^2) < 1e-38)
 H_MIN = 1e-16
 WINDOW_CHUNK = 1000  # steps between window choices (a host-side check)
 
@@ -100,6 +101,7 @@ class KSOM(Learner):
         else:
             index, inside, d2 = self.lattice.neighbours(mu, self.window)  # [S, W]
             h = torch.exp(-d2 / (2 * lr["sigma"].square())) * inside  # the same h, on the window
+        h = h * (h >= H_MIN)  # both ways the same neurons learn, and no denormal h slows the step
         w, theta, A = (self._gather(k, index) for k in ("w", "theta", "A"))
         b, A_bar = self.blend(h.unsqueeze(1), w, theta, A)
         b, A_bar = b[:, 0], A_bar[:, 0]  # [S, 6], [S, 6, 4]
