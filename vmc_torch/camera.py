@@ -471,6 +471,7 @@ class FrozenRig:
                                       for c in cams for k in (0, 1)])  # [4] px/mm
             self.centre = torch.stack([c._p(k, like) for c in cams for k in ("cx", "cy")])  # [4] px
             self.size = rig.image_size.to(like)  # [4] px
+            self.one = torch.ones((), dtype=dtype, device=device)
 
     def camera_points(self, x: torch.Tensor) -> torch.Tensor:
         """[..., 3] world m -> [..., 2, 3] in each camera's frame."""
@@ -491,10 +492,13 @@ class FrozenRig:
         a = kappa1 * xy_u.square().sum(-1)  # [..., 2]
         # invert Tsai's distortion as TsaiCamera.distort, from the closer start s = 1 / (1 + a):
         # its error is O(a^2), so FAST_NEWTON_STEPS reach the same root to rounding
-        s = 1 / (1 + a)
+        # (no Python numbers in these ops: each would cost a scalar-to-tensor copy, several times
+        # the op itself at the plant's batch sizes)
+        one = self.one if x_c.dtype == self.one.dtype else self.one.to(x_c)
+        s = torch.reciprocal(a + one)
         for _ in range(FAST_NEWTON_STEPS):
-            s2 = s * s
-            s = s - (s * (1 + a * s2) - 1) / (1 + 3 * a * s2)
+            as2 = a * s * s
+            s = s - (torch.addcmul(s, s, as2) - one) / torch.add(one, as2, alpha=3)  # s(1 + a s^2) - 1 over 1 + 3 a s^2
         return (xy_u * s.unsqueeze(-1)).flatten(-2) * scale + centre
 
     def visible(self, x: torch.Tensor) -> torch.Tensor:

@@ -106,8 +106,8 @@ class Learner:
     def winner(self, u: torch.Tensor) -> torch.Tensor:
         """Eq. (6): mu = argmin_gamma ||u_t - w_gamma||.  u [S, T, 4] -> mu [S, T]."""
         w = self.state["w"]  # [S, L, 4]
-        d2 = (w.square().sum(-1).unsqueeze(1)  # [S, 1, L]
-              - 2 * torch.bmm(u, w.transpose(1, 2)))  # [S, T, L]; ||u||^2 is the same for every gamma
+        # ||w||^2 - 2 u.w  [S, T, L] (||u||^2 is the same for every gamma), fused in one op
+        d2 = torch.baddbmm(w.square().sum(-1).unsqueeze(1), u, w.transpose(1, 2), alpha=-2)
         return d2.argmin(dim=-1)
 
     def update_weights(self, u: torch.Tensor, h: torch.Tensor, eta_w) -> None:

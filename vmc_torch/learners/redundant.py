@@ -161,14 +161,14 @@ class RedundantSOM(SubclusterSOM):
         if self.anchor:
             pairs.append((theta0 - bank["theta"], v0 - bank["v"]))
         lam = self.forget ** len(pairs)
-        m = live.to(self.dtype)[..., None, None]
+        m = live[..., None, None]
         R, Q = bank["R"], bank["Q"]
-        R_new, Q_new = lam * R + (1 - lam) * self._ridge_eye(*live.shape), lam * Q
+        R_new, Q_new = lam * R + (1 - lam) * self._ridge_eye(), lam * Q  # the ridge decays back in: R stays invertible
         for dtheta, dv in pairs:
             R_new = R_new + dv.unsqueeze(-1) * dv.unsqueeze(-2)
             Q_new = Q_new + dtheta.unsqueeze(-1) * dv.unsqueeze(-2)
-        bank["R"] = m * R_new + (1 - m) * R
-        bank["Q"] = m * Q_new + (1 - m) * Q
+        bank["R"] = torch.where(m, R_new, R)
+        bank["Q"] = torch.where(m, Q_new, Q)
         A_new = torch.linalg.solve(bank["R"], bank["Q"].transpose(-1, -2)).transpose(-1, -2)  # Q R^-1, R symmetric
         bank["A"] = torch.where(live[..., None, None], A_new, bank["A"])
         bank["moves"] = bank["moves"] + live * len(pairs)

@@ -182,7 +182,7 @@ class SubclusterSOM(Learner):
     def winner_live(self, u: torch.Tensor) -> torch.Tensor:
         """Eq. (6) over neurons that hold at least one sub-cluster (others have no answer)."""
         w = self.state["w"]
-        d2 = w.square().sum(-1).unsqueeze(1) - 2 * torch.bmm(u, w.transpose(1, 2))  # [S, T, L]
+        d2 = torch.baddbmm(w.square().sum(-1).unsqueeze(1), u, w.transpose(1, 2), alpha=-2)  # [S, T, L]
         dead = (self.state["count"] == 0).unsqueeze(1)
         return d2.masked_fill(dead, float("inf")).argmin(dim=-1)
 
