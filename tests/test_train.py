@@ -176,3 +176,29 @@ def test_evaluate_changes_test_time_options(tiny_run, tmp_path):
     assert all(v["robot_moves_per_query"] == 4.0 for v in r["tasks"]["isolated"].values())
     proc = run("vmc_torch.evaluate", [ck, "reach.probe=-1", f"hydra.run.dir={tmp_path}"], tmp_path)
     assert _assert_one_line_error(proc, "model.probe").startswith("error:")
+
+
+@pytest.mark.parametrize("model", ["sc", "ksom"])
+def test_seed_shards_in_worker_processes_equal_one_batch(tmp_path, model):
+    """workers=2 trains the seeds in two processes and joins them: the same networks as one batch
+    (the banks of the shards grow to different capacities: the join pads them). float64, and ksom
+    with its limiter: a batch of 1 rounds differently from a batch of 3, and ksom's unlimited
+    self-motion drift amplifies any last-bit difference."""
+    states = []
+    extra = ["model.limiter=true"] if model == "ksom" else []
+    for workers in (1, 2):
+        out = tmp_path / f"w{workers}"
+        proc = run("vmc_torch.train", TINY + extra + [f"model={model}", "n_seeds=3", f"workers={workers}", "dtype=float64",
+                                                      "model.capacity=4", "eval.n_test=50", f"hydra.run.dir={out}"], tmp_path)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        states.append(checkpoint.load(out / "checkpoint.safetensors")[0])
+        r = json.loads((out / "results.json").read_text())
+        assert r["n_seeds"] == 3 and len(r["tasks"]["isolated"]["la"]["cartesian_mm"]["per_seed"]) == 3
+    assert states[0].keys() == states[1].keys()
+    for k in states[0]:
+        if states[0][k].is_floating_point():
+            torch.testing.assert_close(states[1][k], states[0][k], rtol=0, atol=1e-6)
+        else:
+            assert torch.equal(states[0][k], states[1][k]), k
+    if model == "sc":
+        assert states[0]["theta"].shape[2] > 4  # the banks grew

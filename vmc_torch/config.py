@@ -124,6 +124,7 @@ class TrainApp:
     device: str = "cpu"
     dtype: str = "float32"
     threads: int = 0  # torch CPU threads; 0 = auto: 1 for up to 2 seeds (small tensors), all cores for more
+    workers: int = 0  # CPU: processes that each train a shard of the seeds in one pass; 0 = auto (one per core for > 2 seeds)
 
 
 @dataclass
@@ -198,6 +199,7 @@ def validate_train_app(cfg) -> None:
     check_positive("eval.chunk", cfg.eval.chunk)
     check_positive("log.every", cfg.log.every)
     check_positive("threads", cfg.threads, minimum=0)  # 0: auto
+    check_positive("workers", cfg.workers, minimum=0)  # 0: auto
     if cfg.seed < 0:
         raise ConfigError(f"seed must be >= 0, got {cfg.seed}")
     m = cfg.model

@@ -33,6 +33,10 @@ class RunLogger:
             for tag, v in sched.items():
                 w.add_scalar(tag, v, t)
 
+    def close(self) -> None:
+        for w in self.writers:
+            w.close()
+
     def final(self, learner, report: Dict, errors: Dict, plant, results: Dict) -> None:
         from . import figures
 

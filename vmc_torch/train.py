@@ -15,7 +15,7 @@ import torch
 from omegaconf import OmegaConf
 
 from . import checkpoint
-from .cli import entry_point, start_run
+from .cli import entry_point, resolve_dtype, start_run
 from .config import validate_train_app
 from .lattice import Lattice, Schedules
 from .learners import UnitPlant, get_learner
@@ -81,44 +81,101 @@ def print_table(report: Dict, run_dir: Path, task: str = "isolated", tensorboard
         print(f"TensorBoard:   tensorboard --logdir {run_dir / 'tb'}")
 
 
-@entry_point("train")
-def main(cfg) -> None:
-    validate_train_app(cfg)
-    device, dtype, run_dir = start_run(cfg, cfg.n_seeds)
-    plant = build_plant(cfg, device, dtype)
-    seeds = [cfg.seed + k for k in range(cfg.n_seeds)]
+def shard_seeds(cfg, device) -> List[List[int]]:
+    """The seeds each training process takes: all in one pass, or on a CPU with more than 2 seeds
+    one contiguous shard per core (`workers`; a torch step on small tensors uses one core)."""
+    import os
 
+    seeds = [cfg.seed + k for k in range(cfg.n_seeds)]
+    n = cfg.workers or (min(os.cpu_count() or 1, cfg.n_seeds) if cfg.n_seeds > 2 else 1)
+    n = 1 if device.type != "cpu" else min(n, cfg.n_seeds)
+    size = -(-cfg.n_seeds // n)
+    return [seeds[i:i + size] for i in range(0, cfg.n_seeds, size)]
+
+
+def train_seeds(cfg, seeds: List[int], device, dtype, logger, progress: bool):
+    """Generate the data of `seeds` and train their networks in one pass (per-seed TensorBoard
+    scalars through `logger`) -> (learner, plant, data_seconds, train_seconds)."""
+    plant = build_plant(cfg, device, dtype)
     t0 = time.perf_counter()
     theta, x, u = make_training_data(plant, seeds, cfg.data.n_train, device)
     data_seconds = time.perf_counter() - t0
-
-    learner = build_learner(cfg.model, cfg.n_seeds, cfg.data.n_train, plant.n_joints, device, dtype)
+    learner = build_learner(cfg.model, len(seeds), cfg.data.n_train, plant.n_joints, device, dtype)
     learner.init_state(seed_generators(seeds, device, 0))
     norm = plant.normaliser
-    uplant = UnitPlant(plant, limiter=cfg.model.limiter,
-                       generator=seed_generators([cfg.seed], device, 3)[0])
-
-    from .tb import RunLogger
-
-    logger = RunLogger(run_dir, seeds, cfg, enabled=cfg.log.tensorboard)
-    progress = None
-    if cfg.log.progress:
+    uplant = UnitPlant(plant, limiter=cfg.model.limiter, generator=seed_generators([cfg.seed], device, 3)[0])
+    bar = None
+    if progress:
         from tqdm import tqdm
 
-        progress = tqdm(total=cfg.data.n_train, desc=f"train {cfg.model.name} x{cfg.n_seeds}", unit="step",
-                        mininterval=1.0)
+        bar = tqdm(total=cfg.data.n_train, desc=f"train {cfg.model.name} x{cfg.n_seeds}", unit="step", mininterval=1.0)
     t0 = time.perf_counter()
     per_seed = [learner.draw_streams(cfg.data.n_train, g) for g in seed_generators(seeds, device, 2)]
     streams = {k: torch.stack([p[k] for p in per_seed]) for k in (per_seed[0] if per_seed else {})}
     learner.fit(norm.u_to_unit(u), norm.theta_to_unit(theta), uplant, x_train=x, streams=streams,
                 on_log=lambda t, means: logger.train_scalars(t, means, learner), log_every=cfg.log.every,
-                progress=progress)
+                progress=bar)
     if device.type == "cuda":
         torch.cuda.synchronize()
     train_seconds = time.perf_counter() - t0
-    if progress is not None:
-        progress.close()
+    if bar is not None:
+        bar.close()
+    return learner, plant, data_seconds, train_seconds
 
+
+def _train_shard(cfg_dict, seeds, run_dir, progress):
+    """A worker process: one shard of the seeds, one torch thread -> (state on the CPU, moves, data s)."""
+    from .tb import RunLogger
+
+    torch.set_num_threads(1)
+    torch.set_flush_denormal(True)
+    cfg = OmegaConf.create(cfg_dict)
+    logger = RunLogger(Path(run_dir), seeds, cfg, enabled=cfg.log.tensorboard)
+    learner, _, data_seconds, _ = train_seeds(cfg, seeds, torch.device("cpu"), resolve_dtype(cfg.dtype), logger, progress)
+    logger.close()
+    return learner.state_dict(), learner.moves_per_sample, data_seconds
+
+
+def train_sharded(cfg, shards: List[List[int]], device, dtype, run_dir: Path):
+    """Train each shard in its own process (fork: nothing is re-imported) and join the networks
+    along the seed axis (padded banks grown to the largest capacity) -> (learner, plant, data s)."""
+    import multiprocessing
+
+    cfg_dict = OmegaConf.to_container(cfg, resolve=True)
+    with multiprocessing.get_context("fork").Pool(len(shards)) as pool:
+        parts = pool.starmap(_train_shard, [(cfg_dict, sh, str(run_dir), cfg.log.progress and i == 0)
+                                            for i, sh in enumerate(shards)])
+    plant = build_plant(cfg, device, dtype)
+    capacity = max(p[0]["theta"].shape[2] for p in parts) if cfg.model.name != "ksom" else None
+    states = []
+    for sh, (state, _, _) in zip(shards, parts):
+        shard = build_learner(cfg.model, len(sh), cfg.data.n_train, plant.n_joints, device, dtype)
+        shard.load_state_dict(state)
+        if capacity is not None:
+            shard.grow(capacity)
+        states.append(shard.state)
+    learner = build_learner(cfg.model, cfg.n_seeds, cfg.data.n_train, plant.n_joints, device, dtype)
+    learner.load_state_dict({k: torch.cat([s[k] for s in states]) for k in states[0]})
+    learner.moves_per_sample = torch.cat([p[1] for p in parts]).to(device)
+    return learner, plant, max(p[2] for p in parts)
+
+
+@entry_point("train")
+def main(cfg) -> None:
+    validate_train_app(cfg)
+    device, dtype, run_dir = start_run(cfg, cfg.n_seeds)
+    from .tb import RunLogger
+
+    seeds = [cfg.seed + k for k in range(cfg.n_seeds)]
+    shards = shard_seeds(cfg, device)
+    if len(shards) == 1:
+        logger = RunLogger(run_dir, seeds, cfg, enabled=cfg.log.tensorboard)
+        learner, plant, data_seconds, train_seconds = train_seeds(cfg, seeds, device, dtype, logger, cfg.log.progress)
+    else:
+        t0 = time.perf_counter()  # the whole pool: start, data, training, joining
+        learner, plant, data_seconds = train_sharded(cfg, shards, device, dtype, run_dir)
+        train_seconds = time.perf_counter() - t0 - data_seconds
+        logger = RunLogger(run_dir, seeds, cfg, enabled=cfg.log.tensorboard)  # the workers' scalars are there
     meta = {"model": cfg.model.name, "lattice": list(cfg.model.lattice), "n_seeds": cfg.n_seeds,
             "seeds": seeds, "step": cfg.data.n_train, "plant": checkpoint.plant_fingerprint(plant),
             "config": OmegaConf.to_container(cfg, resolve=True)}

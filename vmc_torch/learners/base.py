@@ -69,6 +69,7 @@ class Learner:
     restarts = 0  # moves to the criterion's next candidate when a reach stalls (sc; needs `ranked`)
     probe = 0  # times a stalled reach may measure the image Jacobian by joint probes (sc)
     probe_step = 0.01  # the probes' joint step (normalised)
+    stall_ratio, stall_px = 0.5, 0.3  # stalled: a fine step kept > stall_ratio of an error > stall_px
 
     def __init__(self, lattice: Lattice, n_seeds: int, schedules: Schedules, n_joints: int = 6,
                  device="cpu", dtype=torch.float32):
@@ -199,6 +200,9 @@ class Learner:
         u [S, T, 4] unit targets; theta_current [S, T, 6] unit (lazy arm).  Commands pass the
         plant's limiter; `outside` records where the network asked for more than the limits.
         `query(u, criterion, theta_current) -> (theta0, A)` replaces `self.query` (e.g. Eqs. 32-33).
+        A reach is stalled when a fine step kept more than `stall_ratio` of an image error above
+        `stall_px`; with `probe` it then measures J by joint probes and goes on with its
+        pseudo-inverse, with `restarts` (own query only) it moves to the criterion's next candidate.
         """
         if fine_steps < 0:
             raise ConfigError(f"fine_steps must be >= 0, got {fine_steps}")
@@ -221,12 +225,13 @@ class Learner:
         for k in range(fine_steps + 1):
             if k > 0:
                 if self.probe:  # a stalled reach measures the image Jacobian where it is (keeps the branch)
-                    first = stalled & (probed < self.probe)
+                    # (computed for every target, fixed shapes; the arm moves only where probe_now)
+                    probe_now = stalled & (probed < self.probe)
                     J = probe_jacobian(plant, theta, v, self.probe_step)  # [S, T, 4, 6]
                     free = (theta.abs() < 1 - 1e-6).to(J)  # a joint on its limit cannot help
-                    A = torch.where(first[..., None, None], position_pinv(J * free.unsqueeze(-2)), A)
-                    moves = moves + first * theta.shape[-1]
-                    probed, stalled = probed + first, stalled & ~first
+                    A = torch.where(probe_now[..., None, None], position_pinv(J * free.unsqueeze(-2)), A)
+                    moves = moves + probe_now * theta.shape[-1]
+                    probed, stalled = probed + probe_now, stalled & ~probe_now
                 step = (A @ (u - v).unsqueeze(-1)).squeeze(-1)  # Eq. (28)
                 if self.limit_aware:
                     step = free_step(theta, step)
