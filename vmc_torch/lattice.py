@@ -50,8 +50,8 @@ class Lattice:
         """The lattice offsets o [W, 3] (long) with exp(-||o||^2 / (2 sigma^2)) >= h_min: the only
         neurons a winner's neighbourhood reaches with a weight above h_min (host-side, once per chunk)."""
         reach2 = 2.0 * sigma * sigma * math.log(1.0 / h_min)
-        axes = [torch.arange(-min(s - 1, int(math.sqrt(reach2))), min(s - 1, int(math.sqrt(reach2))) + 1)
-                for s in self.sides]
+        radius = int(math.sqrt(reach2))
+        axes = [torch.arange(-min(s - 1, radius), min(s - 1, radius) + 1) for s in self.sides]
         offsets = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 3)
         return offsets[offsets.square().sum(-1) <= reach2].to(self.coords.device)
 

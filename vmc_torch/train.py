@@ -81,16 +81,16 @@ def print_table(report: Dict, run_dir: Path, task: str = "isolated", tensorboard
         print(f"TensorBoard:   tensorboard --logdir {run_dir / 'tb'}")
 
 
-def shard_seeds(cfg, device) -> List[List[int]]:
+def shard_seeds(seeds: List[int], workers: int, device) -> List[List[int]]:
     """The seeds each training process takes: all in one pass, or on a CPU with more than 2 seeds
-    one contiguous shard per core (`workers`; a torch step on small tensors uses one core)."""
+    one contiguous shard per core (`workers`, 0 = auto; a torch step on small tensors uses one core)."""
     import os
 
-    seeds = [cfg.seed + k for k in range(cfg.n_seeds)]
-    n = cfg.workers or (min(os.cpu_count() or 1, cfg.n_seeds) if cfg.n_seeds > 2 else 1)
-    n = 1 if device.type != "cpu" else min(n, cfg.n_seeds)
-    size = -(-cfg.n_seeds // n)
-    return [seeds[i:i + size] for i in range(0, cfg.n_seeds, size)]
+    S = len(seeds)
+    n = workers or (min(os.cpu_count() or 1, S) if S > 2 else 1)
+    n = 1 if device.type != "cpu" else min(n, S)
+    size = -(-S // n)
+    return [seeds[i:i + size] for i in range(0, S, size)]
 
 
 def train_seeds(cfg, seeds: List[int], device, dtype, logger, progress: bool):
@@ -146,14 +146,15 @@ def train_sharded(cfg, shards: List[List[int]], device, dtype, run_dir: Path):
         parts = pool.starmap(_train_shard, [(cfg_dict, sh, str(run_dir), cfg.log.progress and i == 0)
                                             for i, sh in enumerate(shards)])
     plant = build_plant(cfg, device, dtype)
-    capacity = max(p[0]["theta"].shape[2] for p in parts) if cfg.model.name != "ksom" else None
-    states = []
+    learners = []
     for sh, (state, _, _) in zip(shards, parts):
-        shard = build_learner(cfg.model, len(sh), cfg.data.n_train, plant.n_joints, device, dtype)
-        shard.load_state_dict(state)
-        if capacity is not None:
-            shard.grow(capacity)
-        states.append(shard.state)
+        learners.append(build_learner(cfg.model, len(sh), cfg.data.n_train, plant.n_joints, device, dtype))
+        learners[-1].load_state_dict(state)
+    if hasattr(learners[0], "grow"):  # padded banks: every shard to the largest capacity
+        capacity = max(lr.capacity for lr in learners)
+        for lr in learners:
+            lr.grow(capacity)
+    states = [lr.state for lr in learners]
     learner = build_learner(cfg.model, cfg.n_seeds, cfg.data.n_train, plant.n_joints, device, dtype)
     learner.load_state_dict({k: torch.cat([s[k] for s in states]) for k in states[0]})
     learner.moves_per_sample = torch.cat([p[1] for p in parts]).to(device)
@@ -167,7 +168,7 @@ def main(cfg) -> None:
     from .tb import RunLogger
 
     seeds = [cfg.seed + k for k in range(cfg.n_seeds)]
-    shards = shard_seeds(cfg, device)
+    shards = shard_seeds(seeds, cfg.workers, device)
     if len(shards) == 1:
         logger = RunLogger(run_dir, seeds, cfg, enabled=cfg.log.tensorboard)
         learner, plant, data_seconds, train_seconds = train_seeds(cfg, seeds, device, dtype, logger, cfg.log.progress)

@@ -224,8 +224,9 @@ class Learner:
         moves = torch.ones(theta.shape[:-1], device=theta.device, dtype=theta.dtype)
         for k in range(fine_steps + 1):
             if k > 0:
-                if self.probe:  # a stalled reach measures the image Jacobian where it is (keeps the branch)
-                    # (computed for every target, fixed shapes; the arm moves only where probe_now)
+                if self.probe and k > 1:  # a stalled reach (none before one fine step) measures the
+                    # image Jacobian where it is, keeping its branch (computed for every target,
+                    # fixed shapes; the arm moves only where probe_now)
                     probe_now = stalled & (probed < self.probe)
                     J = probe_jacobian(plant, theta, v, self.probe_step)  # [S, T, 4, 6]
                     free = (theta.abs() < 1 - 1e-6).to(J)  # a joint on its limit cannot help
