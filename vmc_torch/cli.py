@@ -29,9 +29,30 @@ def entry_point(config_name: str) -> Callable:
                 print(f"error: {err}", file=sys.stderr)
                 sys.exit(2)
 
-        return hydra.main(config_path=str(conf_dir()), config_name=config_name, version_base="1.3")(guarded)
+        run = hydra.main(config_path=str(conf_dir()), config_name=config_name, version_base="1.3")(guarded)
+
+        @functools.wraps(task)
+        def checked():
+            check_group_choices(sys.argv[1:])
+            return run()
+
+        return checked
 
     return wrap
+
+
+def check_group_choices(overrides) -> None:
+    """`group=option` for a config group of conf/ (model, robot, camera, plant, task) must name a
+    file of that group: one line and exit status 2 instead of Hydra's composition report."""
+    for arg in overrides:
+        key, eq, value = arg.partition("=")
+        group = conf_dir() / key
+        if not eq or not key.isidentifier() or not group.is_dir() or "," in value:  # (sweeps: Hydra checks)
+            continue
+        options = sorted(f.stem for f in group.glob("*.yaml"))
+        if value not in options:
+            print(f"error: {key} {value!r} not supported. Available: {', '.join(options)}", file=sys.stderr)
+            sys.exit(2)
 
 
 def resolve_device(name: str) -> torch.device:
