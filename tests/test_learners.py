@@ -7,14 +7,13 @@ import math
 import numpy as np
 import pytest
 import torch
-from omegaconf import OmegaConf
 
 from vmc_torch.criteria import Candidates, choose, condition_number
+from vmc_torch.lattice import Lattice
 from vmc_torch.errors import ConfigError
-from vmc_torch.lattice import Lattice, Schedules
-from vmc_torch.learners import KSOM, SubclusterSOM, UnitPlant
+from vmc_torch.learners import KSOM, SubclusterSOM, UnitPlant, build_learner
 from vmc_torch.plant import Plant
-from vmc_torch.train import build_learner, make_training_data, seed_generators
+from vmc_torch.pipeline import make_training_data, seed_generators
 
 F64 = torch.float64
 SCHED = {"eta_w": [0.5, 0.1], "eta_t": [0.5, 0.2], "eta_a": [0.9, 0.5], "sigma": [1.0, 0.3]}
@@ -186,7 +185,7 @@ def test_ksom_matches_per_neuron_reference(plant, data40, limiter):
     u, th = data40
     N = u.shape[1]
     sides = (2, 2, 2)
-    learner = KSOM(Lattice(sides), 1, Schedules(SCHED, N, "exponential"), a_init_scale=0.5, dtype=F64)
+    learner = KSOM(1, N, lattice=list(sides), **SCHED, a_init_scale=0.5, dtype=F64)
     learner.init_state([torch.Generator().manual_seed(7)])
     init = {k: _np(v[0]).copy() for k, v in learner.state.items()}
     up = UnitPlant(plant, limiter=limiter)
@@ -208,7 +207,7 @@ def test_ksom_window_matches_full_neighbourhood(plant, data40):
     u, th = data40
     N, sides = u.shape[1], (4, 4, 4)
     sched = dict(SCHED, sigma=[0.6, 0.05])
-    learner = KSOM(Lattice(sides), 2, Schedules(sched, N, "exponential"), a_init_scale=0.5, dtype=F64)
+    learner = KSOM(2, N, lattice=list(sides), **sched, a_init_scale=0.5, dtype=F64)
     learner.init_state([torch.Generator().manual_seed(7), torch.Generator().manual_seed(8)])
     init = {k: _np(v).copy() for k, v in learner.state.items()}
     up = UnitPlant(plant, limiter=True)
@@ -242,7 +241,7 @@ def test_ksom_limiter_changes_result(plant, data40):
     u, th = data40
     out = []
     for limiter in (True, False):
-        learner = KSOM(Lattice((2, 2, 2)), 1, Schedules(SCHED, u.shape[1]), a_init_scale=0.5, dtype=F64)
+        learner = KSOM(1, u.shape[1], lattice=[2, 2, 2], **SCHED, a_init_scale=0.5, dtype=F64)
         learner.init_state([torch.Generator().manual_seed(7)])
         learner.fit(u, th, UnitPlant(plant, limiter=limiter))
         out.append(learner.state["A"])
@@ -254,7 +253,7 @@ SC_SCHED = {"eta_w": [0.5, 0.1], "eta_t": [0.6, 0.3], "eta_a": [0.9, 0.5], "sigm
 
 
 def _run_sc(plant, u, th, limiter=True, a_init="nearest", capacity=48, K=0.3, sigma_sub=1.0, seed=5):
-    learner = SubclusterSOM(Lattice((2, 2, 2)), 1, Schedules(SC_SCHED, u.shape[1]), K=K, sigma_sub=sigma_sub,
+    learner = SubclusterSOM(1, u.shape[1], lattice=[2, 2, 2], **SC_SCHED, K=K, sigma_sub=sigma_sub,
                             capacity=capacity, a_init=a_init, a_init_scale=0.5, dtype=F64)
     learner.init_state([torch.Generator().manual_seed(seed)])
     init = {k: _np(v[0]).copy() for k, v in learner.state.items()}
@@ -307,7 +306,7 @@ def test_subcluster_growth_keeps_data(plant, data_pairs):
 
 
 def test_subcluster_grow_pads_only():
-    learner = SubclusterSOM(Lattice((2, 2, 2)), 2, Schedules(SC_SCHED, 10), capacity=3, dtype=F64)
+    learner = SubclusterSOM(2, 10, lattice=[2, 2, 2], **SC_SCHED, capacity=3, dtype=F64)
     learner.init_state([torch.Generator().manual_seed(s) for s in (0, 1)])
     g = torch.Generator().manual_seed(3)
     learner.state["theta"] = torch.rand(learner.state["theta"].shape, generator=g, dtype=F64)
@@ -326,9 +325,8 @@ def test_subcluster_grow_pads_only():
 def test_subcluster_k_threshold_hand_made(plant):
     """Neuron 0 always wins (u_t = w_0, the others far away); constant eta_t = 0.5; K = 0.5."""
     K, eta_t, sigma_sub = 0.5, 0.5, 1.0
-    sched = Schedules({"eta_w": [1e-9, 1e-9], "eta_t": [eta_t, eta_t], "eta_a": [0.5, 0.5], "sigma": [1.0, 1.0]},
-                      100, "constant")
-    lr = SubclusterSOM(Lattice((2, 2, 2)), 1, sched, K=K, sigma_sub=sigma_sub, capacity=16, dtype=F64)
+    sched, n_sched = dict({"eta_w": [1e-9, 1e-9], "eta_t": [eta_t, eta_t], "eta_a": [0.5, 0.5], "sigma": [1.0, 1.0]}, schedule="constant"), 100
+    lr = SubclusterSOM(1, n_sched, lattice=[2, 2, 2], **sched, K=K, sigma_sub=sigma_sub, capacity=16, dtype=F64)
     lr.init_state([torch.Generator().manual_seed(0)])
     u0 = torch.tensor([0.1, -0.2, 0.15, -0.1], dtype=F64)
     lr.state["w"][0] = u0 + 10.0
@@ -380,22 +378,22 @@ def _model_cfg(name):
     base = dict(lattice=[3, 3, 3], schedule="exponential", eta_w=[1.0, 0.1], eta_t=[0.5, 0.3],
                 eta_a=[0.9, 0.5], sigma=[2.0, 0.5], a_init_scale=0.1)
     if name == "ksom":
-        return OmegaConf.create(dict(name="ksom", **base))
-    return OmegaConf.create(dict(name="sc_paper", K=1.0, sigma_sub=0.5, capacity=8, a_init="nearest", **base))
+        return base
+    return dict(K=1.0, sigma_sub=0.5, capacity=8, a_init="nearest", **base)
 
 
 N_SEEDRUN = 150
 
 
 def _unit_data(plant, seeds):
-    theta, _, u = make_training_data(plant, seeds, N_SEEDRUN, "cpu")
+    theta, _, u = make_training_data(plant, seeds, N_SEEDRUN)
     norm = plant.normaliser
     return norm.u_to_unit(u), norm.theta_to_unit(theta)
 
 
 def _train(plant, name, seeds, data):
     u, th = data
-    lr = build_learner(_model_cfg(name), len(seeds), N_SEEDRUN, plant.n_joints, "cpu", F64)
+    lr = build_learner(name, len(seeds), N_SEEDRUN, plant.n_joints, "cpu", F64, **_model_cfg(name))
     lr.init_state(seed_generators(seeds, "cpu", 0))
     lr.fit(u, th, UnitPlant(plant, limiter=True))
     return lr
@@ -530,7 +528,7 @@ def test_criteria_pick_expected_live_slot():
 def test_subcluster_query_uses_criteria_on_hand_bank():
     """The same hand-made bank inside a SubclusterSOM: query returns the chosen slot's Eq. (27)."""
     centres, A, mask, theta_c = _hand_candidates()
-    lr = SubclusterSOM(Lattice((2, 2, 2)), 1, Schedules(SC_SCHED, 10), capacity=4, dtype=F64)
+    lr = SubclusterSOM(1, 10, lattice=[2, 2, 2], **SC_SCHED, capacity=4, dtype=F64)
     lr.init_state([torch.Generator().manual_seed(0)])
     w = torch.full((8, 4), 5.0, dtype=F64)
     w[3] = torch.tensor([0.1, 0.2, -0.1, 0.0])
@@ -566,15 +564,15 @@ def _jacobian_setup(plant):
 
 def _reach_learner(name, th_star, u_star, A):
     if name == "ksom":
-        sched = Schedules({"eta_w": [0.1, 0.1], "eta_t": [0.1, 0.1], "eta_a": [0.1, 0.1], "sigma": [1.0, 0.01]}, 10)
-        lr = KSOM(Lattice((2, 2, 2)), 1, sched, dtype=F64)
+        sched, n_sched = {"eta_w": [0.1, 0.1], "eta_t": [0.1, 0.1], "eta_a": [0.1, 0.1], "sigma": [1.0, 0.01]}, 10
+        lr = KSOM(1, n_sched, lattice=[2, 2, 2], **sched, dtype=F64)
         lr.init_state([torch.Generator().manual_seed(0)])
         lr.state["w"][0] = u_star + 3.0
         lr.state["w"][0, 0] = u_star
         lr.state["theta"][0, 0] = th_star
         lr.state["A"][0, 0] = A
     else:
-        lr = SubclusterSOM(Lattice((2, 2, 2)), 1, Schedules(SC_SCHED, 10), capacity=4, dtype=F64)
+        lr = SubclusterSOM(1, 10, lattice=[2, 2, 2], **SC_SCHED, capacity=4, dtype=F64)
         lr.init_state([torch.Generator().manual_seed(0)])
         lr.state["w"][0] = u_star + 3.0
         lr.state["w"][0, 0] = u_star

@@ -1,5 +1,4 @@
-"""Tests for vmc_torch.robot and scripts/make_urdf.py (fast: a few seconds on a CPU)."""
-import importlib.util
+"""Tests for vmc_torch.robot and vmc_torch.dh (the URDF writer) (fast: a few seconds on a CPU)."""
 import math
 from pathlib import Path
 
@@ -14,13 +13,6 @@ URDF = ROOT / "urdf" / "powercube.urdf"
 TINY = ROOT / "tests" / "data" / "tiny_arm.urdf"
 D1, D3, D5, D7 = 0.390, 0.370, 0.310, 0.2656
 TABLE_II_DEG = [(-160, 160), (-95, 95), (-160, 160), (-50, 120), (-90, 90), (-120, 120)]
-
-
-def _load_make_urdf():
-    spec = importlib.util.spec_from_file_location("make_urdf", ROOT / "scripts" / "make_urdf.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +42,7 @@ def eq1(theta):
 
 
 def test_urdf_is_regenerated_byte_for_byte():
-    mod = _load_make_urdf()
+    from vmc_torch import dh as mod
     assert mod.make_urdf(mod.DH_TABLE, mod.LIMITS_DEG).encode("utf-8") == URDF.read_bytes()
 
 

@@ -188,11 +188,11 @@ def test_seed_shards_in_worker_processes_equal_one_batch(tmp_path, model):
     with its limiter: a batch of 1 rounds differently from a batch of 3, and ksom's unlimited
     self-motion drift amplifies any last-bit difference."""
     states = []
-    extra = ["model.limiter=true"] if model == "ksom" else []
+    extra = ["model.limiter=true"] if model == "ksom" else ["model.capacity=4"]
     for workers in (1, 2):
         out = tmp_path / f"w{workers}"
         proc = run("vmc_torch.train", TINY + extra + [f"model={model}", "n_seeds=3", f"workers={workers}", "dtype=float64",
-                                                      "model.capacity=4", "eval.n_test=50", f"hydra.run.dir={out}"], tmp_path)
+                                                      "eval.n_test=50", f"hydra.run.dir={out}"], tmp_path)
         assert proc.returncode == 0, proc.stderr[-2000:]
         states.append(checkpoint.load(out / "checkpoint.safetensors")[0])
         r = json.loads((out / "results.json").read_text())

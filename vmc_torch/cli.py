@@ -34,6 +34,7 @@ def entry_point(config_name: str) -> Callable:
         @functools.wraps(task)
         def checked():
             check_group_choices(sys.argv[1:])
+            check_option_keys(sys.argv[1:], config_name)
             return run()
 
         return checked
@@ -53,6 +54,49 @@ def check_group_choices(overrides) -> None:
         if value not in options:
             print(f"error: {key} {value!r} not supported. Available: {', '.join(options)}", file=sys.stderr)
             sys.exit(2)
+
+
+def check_option_keys(overrides, config_name: str) -> None:
+    """`model.KEY=...` must name an option of the chosen learner (train), `reach.KEY=...` a
+    test-time option of some learner (evaluate): one line and exit status 2 instead of Hydra's
+    report.  The learners declare their options (Learner.Options); nothing is listed here."""
+    from dataclasses import fields
+
+    from .config import ReachConf
+    from .learners import LEARNERS
+
+    choice = _default_choice(config_name, "model")
+    for arg in overrides:
+        key, eq, value = arg.lstrip("+~").partition("=")
+        if key == "model" and eq:
+            choice = value
+    for arg in overrides:
+        key = arg.lstrip("+~").partition("=")[0]
+        group, dot, option = key.partition(".")
+        if not dot or "." in option:
+            continue
+        if group == "model" and choice in LEARNERS:
+            known = [f.name for f in fields(LEARNERS[choice].Options)] + ["name"]
+            what = f"an option of model={choice}"
+        elif group == "reach" and config_name == "evaluate":
+            known = [f.name for f in fields(ReachConf)]
+            what = "a test-time option"
+        else:
+            continue
+        if option not in known:
+            print(f"error: {key} is not {what}. Available: {', '.join(known)}", file=sys.stderr)
+            sys.exit(2)
+
+
+def _default_choice(config_name: str, group: str):
+    """The option a primary config's defaults list picks for `group` (e.g. train.yaml: model: sc)."""
+    import yaml
+
+    path = conf_dir() / f"{config_name}.yaml"
+    for entry in (yaml.safe_load(path.read_text()) or {}).get("defaults", []) if path.is_file() else []:
+        if isinstance(entry, dict) and group in entry:
+            return entry[group]
+    return None
 
 
 def resolve_device(name: str) -> torch.device:

@@ -4,11 +4,11 @@ Only the entry points read config; library functions take plain arguments.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Any, List, Optional
+from dataclasses import dataclass, field, make_dataclass
+from typing import Any, Dict, List, Optional, get_type_hints
 
 from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING
+from omegaconf import MISSING, OmegaConf
 
 from .errors import ConfigError
 
@@ -46,43 +46,29 @@ class PlantApp:
     n_draws: int = 200_000
 
 
-@dataclass
-class ModelConf:
-    """One schema for every learner (each reads the fields it needs); see conf/model/*.yaml."""
+def model_schemas() -> Dict[str, type]:
+    """The `model` config group's schema for each learner: its own Options dataclass (fields,
+    defaults, types) plus `name`, so conf/model/<name>.yaml holds only what differs and an
+    unknown key or a value of the wrong type is refused by Hydra."""
+    from .learners import LEARNERS
 
-    name: str = "sc_paper"
-    lattice: List[int] = field(default_factory=lambda: [7, 7, 7])
-    schedule: str = "exponential"  # Eq. (16)
-    eta_w: List[float] = field(default_factory=lambda: [1.0, 0.1])  # [init, final]
-    eta_t: List[float] = field(default_factory=lambda: [0.5, 0.5])
-    eta_a: List[float] = field(default_factory=lambda: [0.9, 0.9])
-    sigma: List[float] = field(default_factory=lambda: [3.0, 1.5])
-    limiter: bool = True  # hard limiter on every commanded joint vector
-    a_init_scale: float = 0.1  # initial A ~ U(-a, a), normalised units
-    # sub-clustering (sc_paper)
-    K: float = 1.0  # §5.2
-    sigma_sub: float = 0.1  # sigma_t of Eq. (22)
-    capacity: int = 48  # initial bank size C (grown when needed)
-    a_init: str = "nearest"  # a new sub-cluster's A: nearest | random
-    # vmc_torch's own learner (sc): each departure from §4.2 behind its own flag
-    anchor: bool = True  # Eq. (23) around the sub-cluster's own image anchor v^j
-    jacobian: str = "rls"  # rls | eq26
-    forget: float = 0.95  # RLS forgetting factor
-    ridge: float = 1e-4  # RLS ridge (normalised px^2)
-    explore: float = 0.02  # std of the joint perturbation on training fine moves (normalised)
-    min_moves: int = 50  # test time: sub-clusters whose A has seen fewer moves do not compete
-    backtracks: int = 3  # test time: halvings of a fine step that made the image error worse
-    limit_aware: bool = True  # keep every output inside the joint limits by scaling steps
-    broyden: bool = True  # test time: each reach refines its own copy of A from its moves (secant)
-    anchor_radius: float = 0.05  # test time: only anchors within this of the nearest compete (normalised px; 0: off)
-    online_anchor_eta: float = 0.5  # online learning: anchors learn the plant's bias from coarse errors (0: off)
-    online_anchor_sigma: float = 1.5  # ... over the lattice neighbours, exp(-d^2 / sigma^2)
-    max_cond_ratio: float = 2.0  # test time: only A with cond <= ratio x the neuron's best compete (0: off)
-    probe: int = 3  # test time: a stalled reach measures the image Jacobian by joint probes, up to n times
-    probe_step: float = 0.01  # ... each probe moves one joint this far (normalised)
-    restarts: int = 0  # test time: then it moves to the criterion's next candidate, up to n times
-    stall_ratio: float = 0.5  # stalled: a fine step kept more than this fraction of the image error
-    stall_px: float = 0.3  # ... and left more than this (px); keep it above the sensor noise floor
+    return {name: make_dataclass(f"{name}_model", [("name", str, field(default=name))], bases=(cls.Options,))
+            for name, cls in LEARNERS.items()}
+
+
+def reach_schema() -> type:
+    """evaluate's `reach.<option>`: every learner's test-time options (None: as trained)."""
+    from .learners import LEARNERS
+
+    found = {}
+    for cls in LEARNERS.values():
+        hints = get_type_hints(cls.Options)
+        for name in cls.test_time_options():
+            found.setdefault(name, hints[name])
+    return make_dataclass("ReachConf", [(k, Optional[t], field(default=None)) for k, t in found.items()])
+
+
+ReachConf = reach_schema()
 
 
 @dataclass
@@ -115,7 +101,7 @@ class TrainApp:
     robot: RobotConf = field(default_factory=RobotConf)
     camera: CameraConf = field(default_factory=CameraConf)
     plant: PlantConf = field(default_factory=PlantConf)
-    model: ModelConf = field(default_factory=ModelConf)
+    model: Any = MISSING  # a conf/model/ group option (each learner's own schema)
     data: DataConf = field(default_factory=DataConf)
     eval: EvalConf = field(default_factory=EvalConf)
     log: LogConf = field(default_factory=LogConf)
@@ -135,23 +121,6 @@ class TaskConf:
 
 
 @dataclass
-class ReachConf:
-    """Test-time options of `model=sc` to change on a trained checkpoint (None: as trained)."""
-
-    min_moves: Optional[int] = None
-    anchor_radius: Optional[float] = None
-    max_cond_ratio: Optional[float] = None
-    backtracks: Optional[int] = None
-    limit_aware: Optional[bool] = None
-    broyden: Optional[bool] = None
-    probe: Optional[int] = None
-    probe_step: Optional[float] = None
-    restarts: Optional[int] = None
-    stall_ratio: Optional[float] = None
-    stall_px: Optional[float] = None
-
-
-@dataclass
 class EvaluateApp:
     """`python -m vmc_torch.evaluate checkpoint=PATH task=...`."""
 
@@ -164,7 +133,7 @@ class EvaluateApp:
     neighbourhood: bool = True  # trajectories: Eqs. (32)-(33) over similar sub-clusters (§4.5)
     sigma: float = 1.0  # h_gamma spread of Eq. (33), lattice units
     limiter: Optional[bool] = None  # default: as trained
-    reach: ReachConf = field(default_factory=ReachConf)  # sc's test-time options (default: as trained)
+    reach: ReachConf = field(default_factory=ReachConf)  # the learner's test-time options (None: as trained)
     n_test: int = 20_000
     seed: int = 12345
     chunk: int = 8192
@@ -175,6 +144,8 @@ class EvaluateApp:
 
 def register() -> None:
     cs = ConfigStore.instance()
+    for name, node in model_schemas().items():
+        cs.store(group="model", name=f"{name}_schema", node=node)
     cs.store(name="plant_schema", node=PlantApp)
     cs.store(name="train_schema", node=TrainApp)
     cs.store(name="evaluate_schema", node=EvaluateApp)
@@ -202,16 +173,12 @@ def validate_train_app(cfg) -> None:
     check_positive("workers", cfg.workers, minimum=0)  # 0: auto
     if cfg.seed < 0:
         raise ConfigError(f"seed must be >= 0, got {cfg.seed}")
-    m = cfg.model
-    if len(m.lattice) != 3 or any(s < 2 for s in m.lattice):
-        raise ConfigError(f"model.lattice must be 3 sides each >= 2, got {list(m.lattice)}")
-    if not m.K > 0:
-        raise ConfigError(f"model.K must be > 0 (normalised joint distance), got {m.K}")
-    check_positive("model.capacity", m.capacity)
-    for name in ("eta_w", "eta_t", "eta_a", "sigma"):
-        pair = list(getattr(m, name))
-        if len(pair) != 2 or not all(v > 0 for v in pair):
-            raise ConfigError(f"model.{name} must be [init, final] with both > 0, got {pair}")
+    from .learners import get_learner
+    from .learners.base import make_options
+
+    model = OmegaConf.to_container(cfg.model, resolve=True)
+    name = model.pop("name")
+    make_options(get_learner(name).Options, model, name)  # range checks, one line
     for c in cfg.eval.criteria:
         check_criterion(c)
 

@@ -1,9 +1,10 @@
 """`python -m vmc_torch.evaluate checkpoint=PATH task=isolated|line|ellipse|csv [criterion=la|ma|mc]
 [fine_steps=INT] [online=true|false] [neighbourhood=true|false] [task.path=FILE.csv]
-[reach.<option>=VALUE]` (sc's test-time options, e.g. reach.probe=0; see config.ReachConf)
+[reach.<option>=VALUE]` (the learner's test-time options, e.g. reach.probe=0 for model=sc)
 
 Loads a checkpoint (the plant and learner are rebuilt from the config stored in it), runs the
 task, writes results.json (DESIGN.md schema) and, for trajectories, trajectory_<task>_<crit>.csv.
+A thin shell: the work is vmc_torch.pipeline's.
 """
 from __future__ import annotations
 
@@ -11,73 +12,20 @@ import csv
 import json
 import time
 from pathlib import Path
-from typing import Dict, Optional
 
 import torch
 from omegaconf import OmegaConf
-from omegaconf.errors import OmegaConfBaseException
 
-from . import checkpoint
+from . import pipeline
 from .cli import entry_point, start_run
-from .config import TrainApp, validate_evaluate_app
-from .errors import CheckpointError, ConfigError
+from .config import validate_evaluate_app
 from .learners import UnitPlant
-from .metrics import concat_targets, criterion_report, reach_errors
-from .tasks import csv_points, ellipse_points, isolated_targets, line_points, run_isolated
-from .train import build_learner, build_plant, print_table
+from .tasks import csv_points, ellipse_points, line_points
+from .train import print_table
 
 TRAJECTORIES = {"line": lambda cfg, plant: line_points(cfg.task.n_points or 600),
                 "ellipse": lambda cfg, plant: ellipse_points(cfg.task.n_points or 628),
                 "csv": lambda cfg, plant: csv_points(cfg.task.path, plant)}
-
-
-def load_learner(path: str, device, dtype, reach: Optional[Dict] = None):
-    """The learner, plant and training config of a checkpoint; `reach` {option: value} changes
-    sc's test-time options (ReachConf) from what it was trained with."""
-    tensors, meta = checkpoint.load(path)
-    try:
-        # onto the schema, so a checkpoint from before a new option gets that option's default
-        train_cfg = OmegaConf.merge(OmegaConf.structured(TrainApp), meta["config"])
-        if reach:
-            if train_cfg.model.name != "sc":
-                raise ConfigError(f"reach.{next(iter(reach))} is a test-time option of model=sc; "
-                                  f"this checkpoint is model={train_cfg.model.name}")
-            train_cfg.model = OmegaConf.merge(train_cfg.model, reach)
-        plant = build_plant(train_cfg, device, dtype)
-        learner = build_learner(train_cfg.model, meta["n_seeds"], train_cfg.data.n_train, plant.n_joints, device, dtype)
-    except (KeyError, TypeError, ValueError, OmegaConfBaseException) as err:
-        if isinstance(err, CheckpointError) or type(err).__module__.startswith("vmc_torch"):
-            raise
-        raise CheckpointError(f"checkpoint {path!r} has a config this version cannot read ({err})") from None
-    checkpoint.check_compatible(meta, fingerprint=checkpoint.plant_fingerprint(plant), path=path)
-    learner.load_state_dict(tensors)
-    return learner, plant, train_cfg, meta
-
-
-def track(learner, uplant, points, criterion, fine_steps: int, online: bool, neighbourhood: bool, sigma: float):
-    """Follow the points [P, 3] m in order (§5.3.2-5.3.3): each query starts where the arm was left
-    (lazy arm) — the first from the zero configuration — with optional online learning.
-    -> (reach_errors dict of [k+1, S, P], final theta [S, P, 6] rad)."""
-    plant, norm = uplant.plant, uplant.norm
-    S = learner.n_seeds
-    x = points.to(device=plant.device, dtype=plant.dtype)
-    u_px = plant.project(x)
-    u_all = norm.u_to_unit(u_px)
-    theta_c = norm.theta_to_unit(torch.zeros(S, 1, plant.n_joints, device=plant.device, dtype=plant.dtype))
-    query = None
-    if neighbourhood and hasattr(learner, "query_neighbourhood"):
-        query = lambda uu, crit, tc: learner.query_neighbourhood(uu, crit, tc, sigma=sigma)
-    parts, finals = [], []
-    for p in range(x.shape[0]):  # a trajectory is sequential: each point starts from the last
-        u = u_all[p].expand(S, 1, -1)
-        result = learner.reach(u, uplant, criterion, theta_c, fine_steps, query=query)
-        if online:
-            learner.adapt(u, result, uplant, criterion, theta_c)
-        parts.append(reach_errors(result, x[p:p + 1], u_px[p:p + 1], norm.u_half))
-        theta_c = result.theta[-1]
-        finals.append(theta_c)
-    errors = concat_targets(parts)
-    return errors, norm.theta_from_unit(torch.cat(finals, dim=1))
 
 
 def write_trajectory(path: Path, points, errors, theta, plant, seeds) -> None:
@@ -97,26 +45,26 @@ def main(cfg) -> None:
     validate_evaluate_app(cfg)
     device, dtype, run_dir = start_run(cfg)
     reach = {k: v for k, v in OmegaConf.to_container(cfg.reach).items() if v is not None}
-    learner, plant, train_cfg, meta = load_learner(cfg.checkpoint, device, dtype, reach)
-    limiter = train_cfg.model.limiter if cfg.limiter is None else cfg.limiter
+    loaded = pipeline.load(cfg.checkpoint, device, dtype, reach)
+    learner, plant, meta = loaded.learner, loaded.plant, loaded.meta
+    limiter = learner.limiter if cfg.limiter is None else cfg.limiter
     uplant = UnitPlant(plant, limiter=limiter, generator=torch.Generator(device=device).manual_seed(cfg.seed))
-    criteria = [cfg.criterion] if cfg.criterion else list(train_cfg.eval.criteria)
+    criteria = [cfg.criterion] if cfg.criterion else list(loaded.config["eval"]["criteria"])
     name = cfg.task.name
     t0 = time.perf_counter()
     report = {}
     if name == "isolated":
-        g = torch.Generator(device=device).manual_seed(cfg.seed)
-        targets = isolated_targets(plant, cfg.n_test, g)
-        errors = run_isolated(learner, uplant, targets, criteria, cfg.fine_steps, cfg.chunk)
-        report = {c: criterion_report(e, cfg.report_step) for c, e in errors.items()}
+        errors = pipeline.evaluate_isolated(learner, plant, cfg.n_test, criteria, cfg.fine_steps, cfg.seed, cfg.chunk,
+                                            limiter=limiter, noise_seed=cfg.seed)
+        report = pipeline.reports(errors, cfg.report_step)
     else:
         points = TRAJECTORIES[name](cfg, plant)
         for c in criteria:
             if cfg.online:  # each criterion starts from the trained network
-                learner, *_ = load_learner(cfg.checkpoint, device, dtype, reach)
-            errors, theta = track(learner, uplant, points, c, cfg.fine_steps, cfg.online, cfg.neighbourhood,
-                                  cfg.sigma)
-            report[c] = criterion_report(errors, cfg.report_step)
+                learner = pipeline.load(cfg.checkpoint, device, dtype, reach).learner
+            errors, theta = pipeline.track(learner, uplant, points, c, cfg.fine_steps, cfg.online, cfg.neighbourhood,
+                                           cfg.sigma)
+            report[c] = pipeline.reports({c: errors}, cfg.report_step)[c]
             # joint continuity along the path: the largest jump between consecutive points (rad)
             report[c]["max_joint_jump_rad"] = float((theta[:, 1:] - theta[:, :-1]).abs().max()) if theta.shape[1] > 1 else 0.0
             write_trajectory(run_dir / f"trajectory_{name}_{c}.csv", points, errors, theta, plant, meta["seeds"])

@@ -4,7 +4,7 @@ The network is trained offline on a model (the nominal D-H table, a calibrated r
 on the real arm. `make_true_plant` builds that real arm in simulation from a nominal `Plant`:
 
 - link lengths: every non-zero D-H offset d_i (d1, d3, d5, d7 for the PowerCube) is off by
-  +-link_mm (sign drawn from the generator); the URDF is regenerated with scripts/make_urdf.py
+  +-link_mm (sign drawn from the generator); the URDF is regenerated with vmc_torch.dh
   into a temporary directory that lives as long as the plant;
 - joint zero offsets: the arm goes to theta + offset when it is commanded theta, each learned
   joint off by +-joint_offset_deg (`OffsetRobot`, a wrapper around the `Robot`);
@@ -19,7 +19,6 @@ true plant computes exactly what the nominal plant does. Nothing here is used un
 """
 from __future__ import annotations
 
-import importlib.util
 import math
 import tempfile
 from pathlib import Path
@@ -27,29 +26,18 @@ from typing import Dict, Optional, Sequence
 
 import torch
 
+from . import dh
 from .camera import StereoRig
 from .errors import ConfigError
-from .paths import conf_dir
 from .plant import Plant, SensorNoise
 from .robot import Robot
 
-__all__ = ["OffsetRobot", "make_true_plant", "calibration_data", "load_make_urdf", "DEFAULTS"]
+__all__ = ["OffsetRobot", "make_true_plant", "calibration_data", "DEFAULTS"]
 
 # The defaults of make_true_plant (documented in results/REPORT.md; conf/plant/imperfect.yaml
 # carries only the sensor part, since the plant config schema is box + noise).
 DEFAULTS = dict(link_mm=3.0, joint_offset_deg=1.0, camera_shift_mm=5.0, camera_rot_deg=0.3,
                 noise_px=0.3, round_px=True)
-
-
-def load_make_urdf():
-    """The scripts/make_urdf.py module (make_urdf, DH_TABLE, LIMITS_DEG) of the source checkout."""
-    path = conf_dir().parent / "scripts" / "make_urdf.py"
-    if not path.is_file():
-        raise ConfigError(f"link perturbation needs scripts/make_urdf.py (looked at {path})")
-    spec = importlib.util.spec_from_file_location("_vmc_make_urdf", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 class OffsetRobot:
@@ -117,7 +105,7 @@ def make_true_plant(nominal: Plant, *, link_mm: float = 3.0, joint_offset_deg: f
                     limits_deg: Optional[Sequence[tuple]] = None) -> Plant:
     """A plant that is the nominal one with lab-sized errors (see the module docstring).
 
-    nominal: the model (its URDF must be the D-H arm of `dh_table`, default scripts/make_urdf.py's
+    nominal: the model (its URDF must be the D-H arm of `dh_table`, default vmc_torch.dh's
     DH_TABLE / LIMITS_DEG, when link_mm > 0). Magnitudes: link_mm (mm, each non-zero d_i),
     joint_offset_deg (deg, each learned joint), camera_shift_mm (mm, each of tx, ty, tz per
     camera), camera_rot_deg (deg, each of rx, ry, rz per camera); noise_px (px std), round_px.
@@ -137,7 +125,7 @@ def make_true_plant(nominal: Plant, *, link_mm: float = 3.0, joint_offset_deg: f
     # -- links: regenerate the URDF with perturbed d_i
     tmpdir = None
     if link_mm > 0:
-        mu = load_make_urdf()
+        mu = dh
         rows = [tuple(r) for r in (dh_table if dh_table is not None else mu.DH_TABLE)]
         lims = [tuple(r) for r in (limits_deg if limits_deg is not None else mu.LIMITS_DEG)]
         which = [i for i, (_, d, _) in enumerate(rows) if d != 0.0]

@@ -29,12 +29,12 @@ def reach_errors(result, x_target: torch.Tensor, u_target_px: torch.Tensor, u_ha
         "angle_norm": result.theta.norm(dim=-1),
         "outside": result.outside,
         "theta_final": result.theta[-1],  # [S, T, 6] normalised: the configuration each reach ends in
-        "moves": result.moves if result.moves is not None else torch.zeros_like(result.outside[0], dtype=result.x.dtype),
+        "robot_moves": result.robot_moves if result.robot_moves is not None else torch.zeros_like(result.outside[0], dtype=result.x.dtype),
     }
 
 
 # where the targets are in each reach_errors tensor: [k+1, S, T] per step, [S, T, ...] per target
-TARGET_DIM = {"cartesian_mm": 2, "pixel": 2, "angle_norm": 2, "outside": 2, "moves": 1, "theta_final": 1}
+TARGET_DIM = {"cartesian_mm": 2, "pixel": 2, "angle_norm": 2, "outside": 2, "robot_moves": 1, "theta_final": 1}
 
 
 def concat_targets(parts):
@@ -65,5 +65,5 @@ def criterion_report(errors: Dict[str, torch.Tensor], report_step: int) -> Dict:
         "pixel_by_step": [float(v) for v in errors["pixel"].mean(dim=(1, 2))],
         "report_step": k,
         # robot moves per query for the whole reach (coarse + every fine step, with backtracks)
-        "robot_moves_per_query": float(errors["moves"].to(torch.float64).mean()),
+        "robot_moves_per_query": float(errors["robot_moves"].to(torch.float64).mean()),
     }

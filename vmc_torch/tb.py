@@ -9,8 +9,10 @@ import torch
 
 
 class RunLogger:
-    def __init__(self, run_dir: Path, seeds: List[int], cfg, enabled: bool = True):
-        self.run_dir, self.seeds, self.cfg, self.enabled = Path(run_dir), seeds, cfg, enabled
+    """TensorBoard events of one run directory: tb/seed_<k> for each seed (plain values only)."""
+
+    def __init__(self, run_dir: Path, seeds: List[int], enabled: bool = True):
+        self.run_dir, self.seeds, self.enabled = Path(run_dir), list(seeds), enabled
         self.writers = []
         if enabled:
             from torch.utils.tensorboard import SummaryWriter
@@ -37,12 +39,15 @@ class RunLogger:
         for w in self.writers:
             w.close()
 
-    def final(self, learner, report: Dict, errors: Dict, plant, results: Dict) -> None:
+    def final(self, learner, report: Dict, errors: Dict, hparams: Dict, figures_on: bool = True) -> None:
+        """The end of a training run: figures (PNG under figures/, and in TensorBoard), the per-seed
+        error by fine step, the sub-cluster histogram and hparams {name: plain value} with the
+        isolated errors as hparam/ metrics."""
         from . import figures
 
         figs = {}
         state = {k: v.detach().cpu() for k, v in learner.state_dict().items()}
-        if self.cfg.log.figures:
+        if figures_on:
             figs["lattice/input_space"] = figures.lattice_input_space(state["w"][0])
             if "count" in state:
                 live = torch.arange(state["theta"].shape[2]) < state["count"][0].unsqueeze(-1)
@@ -57,10 +62,7 @@ class RunLogger:
                 fig.savefig(out / (tag.replace("/", "_") + ".png"), dpi=110)
         if not self.enabled:
             return
-        hparams = {"model": self.cfg.model.name, "n_train": self.cfg.data.n_train,
-                   "lattice": "x".join(map(str, self.cfg.model.lattice)), "limiter": bool(self.cfg.model.limiter)}
-        if self.cfg.model.name != "ksom":
-            hparams["K"] = float(self.cfg.model.K)
+        step = learner.n_train
         for i, w in enumerate(self.writers):
             metrics = {}
             for c, r in report.items():
@@ -68,10 +70,10 @@ class RunLogger:
                 for k, v in enumerate(errors[c]["cartesian_mm"].mean(dim=2)[:, i].tolist()):
                     w.add_scalar(f"eval/isolated/{c}/cartesian_mm_by_step", v, k)
             if "count" in state:
-                w.add_histogram("sc/subclusters", state["count"][i].to(torch.float64), self.cfg.data.n_train)
+                w.add_histogram("sc/subclusters", state["count"][i].to(torch.float64), step)
             if i == 0:
                 for tag, fig in figs.items():
-                    w.add_figure(tag, fig, self.cfg.data.n_train, close=False)
+                    w.add_figure(tag, fig, step, close=False)
             w.add_hparams({**hparams, "seed": self.seeds[i]}, metrics, run_name=".")
             w.close()
         import matplotlib.pyplot as plt

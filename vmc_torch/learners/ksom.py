@@ -6,13 +6,13 @@ Eqs. (9)-(15). Every quantity is in the normalised units of §5.1.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from typing import Dict, List, Optional
 
 import torch
 
 from ..criteria import Criterion
-from ..lattice import Lattice, Schedules
-from .base import Learner, UnitPlant, per_seed, secant_gain, uniform
+from .base import Learner, SOMOptions, UnitPlant, per_seed, secant_gain, uniform
 
 
 
@@ -23,15 +23,24 @@ H_MIN = 1e-16
 WINDOW_CHUNK = 1000  # steps between window choices (a host-side check)
 
 
+@dataclass
+class KSOMOptions(SOMOptions):
+    """Table III's (eta_w, eta_t, eta_a, sigma) = (0.1, 0.2, 0.9, 0.1), read as final values;
+    no hard limiter (the paper's baseline has none)."""
+
+    eta_t: List[float] = field(default_factory=lambda: [1.0, 0.2])
+    sigma: List[float] = field(default_factory=lambda: [3.0, 0.1])
+    limiter: bool = False
+
+
 class KSOM(Learner):
     """State: w [S, L, 4], theta [S, L, 6], A [S, L, 6, 4] (normalised units)."""
 
     name = "ksom"
+    Options = KSOMOptions
 
-    def __init__(self, lattice: Lattice, n_seeds: int, schedules: Schedules, n_joints: int = 6,
-                 a_init_scale: float = 0.1, device="cpu", dtype=torch.float32):
-        super().__init__(lattice, n_seeds, schedules, n_joints, device, dtype)
-        self.a_init_scale = a_init_scale
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
         self.window: Optional[torch.Tensor] = None  # lattice offsets [W, 3] a step reaches; None: all
 
     def state_shapes(self):
@@ -67,7 +76,7 @@ class KSOM(Learner):
         A_bar = (torch.bmm(h, A.reshape(S, L, n * 4)) / s).reshape(S, T, n, 4)  # [S, T, 6, 4]
         return b, A_bar
 
-    def steps_until_check(self, t: int, remaining: int) -> int:
+    def prepare_chunk(self, t: int, remaining: int) -> int:
         """Pick the neighbourhood window for the next chunk of steps: the neurons a winner reaches
         with h >= H_MIN at the chunk's widest sigma, or the whole lattice while that is most of it."""
         n = min(remaining, WINDOW_CHUNK)
@@ -124,14 +133,14 @@ class KSOM(Learner):
         self._add("w", index, lr["eta_w"] * h.unsqueeze(-1), u_t.unsqueeze(1) - w)
         self._add("theta", index, lr["eta_t"] * hs, e_theta.unsqueeze(1))
         self._add("A", index, (lr["eta_a"] * hs * gain.view(-1, 1, 1)).unsqueeze(-1), outer)
-        return {"v1": v1, "x1": x1, "moves": torch.full_like(gain, 2.0)}  # robot moves: coarse + fine
+        return {"v1": v1, "x1": x1, "robot_moves": torch.full_like(gain, 2.0)}  # robot moves: coarse + fine
 
     @torch.no_grad()
     def adapt(self, u: torch.Tensor, result, plant: UnitPlant, criterion=None, theta_current=None) -> None:
         """Online learning while solving: the standard SOM learns from its own moves, so one more
         training step (Eqs. 7-15) on each target u [S, T, 4] at the final schedule values."""
         t = torch.tensor(self.schedules.t_max, device=self.device, dtype=self.dtype)
-        self.steps_until_check(int(self.schedules.t_max), u.shape[1])
+        self.prepare_chunk(int(self.schedules.t_max), u.shape[1])
         for k in range(u.shape[1]):
             self.step(t, u[:, k], None, plant)
 

@@ -1,4 +1,4 @@
-"""Tests for vmc_torch's own redundancy-preserving SOM (`model=sc`, vmc_torch/learners/redundant.py):
+"""Tests for vmc_torch's own redundancy-preserving SOM (`model=sc`, vmc_torch/learners/sc.py):
 the image anchors (Eq. 23), the RLS Jacobians with forgetting (Eq. 26), the exploration stream
 (Eq. 24), min_moves / limit_aware candidate selection (§4.4), and the limit-aware, backtracking
 reach loop (Eq. 28).  Fast: float64, tiny lattices, a few hundred steps at most.
@@ -8,19 +8,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from omegaconf import OmegaConf
 
 from vmc_torch.errors import ConfigError
-from vmc_torch.lattice import Lattice, Schedules
-from vmc_torch.learners import RedundantSOM, UnitPlant
+from vmc_torch.learners import RedundantSOM, UnitPlant, build_learner
 from vmc_torch.criteria import choose
-from vmc_torch.learners.base import broyden_update, free_step, step_into_limits
+from vmc_torch.learners.base import broyden_update
+from vmc_torch.learners.reach import free_step, step_into_limits
 from vmc_torch.plant import Plant
-from vmc_torch.train import build_learner, seed_generators
+from vmc_torch.pipeline import seed_generators
 
 F64 = torch.float64
 SCHED = {"eta_w": [0.5, 0.1], "eta_t": [0.6, 0.3], "eta_a": [0.9, 0.5], "sigma": [1.0, 0.3]}
-SC_YAML = Path(__file__).resolve().parents[1] / "conf" / "model" / "sc.yaml"
+# hand-made learners: every test-time refinement and the online anchor rule off, so each mechanism
+# is checked against its own hand-worked reference (the defaults are SCOptions')
+BARE = dict(forget=0.95, explore=0.02, max_cond_ratio=0.0, anchor_radius=0.0, online_anchor_eta=0.0, probe=0)
 
 
 # ------------------------------------------------------------------------------------ fixtures
@@ -34,19 +35,12 @@ def _np(x):
 
 
 def _sc_cfg(**over):
-    """conf/model/sc.yaml, shrunk for tests (3x3x3 lattice, softer spread) and overridden."""
-    cfg = OmegaConf.load(SC_YAML)
-    cfg.lattice = [3, 3, 3]
-    cfg.sigma = [2.0, 0.5]
+    """model=sc's options (SCOptions), shrunk for tests (3x3x3 lattice, softer spread) and overridden."""
     # the test-time refinements are tested on their own below; elsewhere they are off so each
     # mechanism is checked against its hand-worked reference
-    cfg.max_cond_ratio = 0.0
-    cfg.anchor_radius = 0.0
-    cfg.broyden = False
-    cfg.probe = 0
-    cfg.restarts = 0
-    for k, v in over.items():
-        cfg[k] = v
+    cfg = dict(lattice=[3, 3, 3], sigma=[2.0, 0.5], max_cond_ratio=0.0, anchor_radius=0.0, broyden=False, probe=0,
+               restarts=0)
+    cfg.update(over)
     return cfg
 
 
@@ -69,9 +63,9 @@ def _streams(learner, seeds, n):
 def _train(plant, cfg, seeds, data):
     u, th = data
     n = u.shape[1]
-    lr = build_learner(cfg, len(seeds), n, plant.n_joints, "cpu", F64)
+    lr = build_learner("sc", len(seeds), n, plant.n_joints, "cpu", F64, **cfg)
     lr.init_state(seed_generators(seeds, "cpu", 0))
-    lr.fit(u, th, UnitPlant(plant, limiter=cfg.limiter), streams=_streams(lr, seeds, n))
+    lr.fit(u, th, UnitPlant(plant, limiter=lr.limiter), streams=_streams(lr, seeds, n))
     return lr
 
 
@@ -146,7 +140,7 @@ def _hand_bank(lr, g, A0_scale=0.1):
     R = lr.ridge * torch.eye(4, dtype=F64).expand(1, 2, 4, 4).clone()
     return {"theta": 0.3 * torch.randn(1, 2, 6, generator=g, dtype=F64), "A": A0.clone(),
             "v": 0.3 * torch.randn(1, 2, 4, generator=g, dtype=F64), "R": R, "Q": A0 @ R,
-            "moves": torch.zeros(1, 2, dtype=F64)}
+            "pairs": torch.zeros(1, 2, dtype=F64)}
 
 
 def _feed(lr, bank, A_true, n, g, log):
@@ -181,8 +175,8 @@ def _wls(A0, ridge, forget, log):
 
 
 def _rls_learner(anchor, forget, ridge=1e-9):
-    return RedundantSOM(Lattice((2, 2, 2)), 1, Schedules(SCHED, 10), capacity=2, dtype=F64, anchor=anchor,
-                        jacobian="rls", forget=forget, ridge=ridge)
+    return RedundantSOM(1, 10, lattice=[2, 2, 2], **SCHED, capacity=2, dtype=F64,
+                        **{**BARE, "anchor": anchor, "jacobian": "rls", "forget": forget, "ridge": ridge})
 
 
 @pytest.mark.parametrize("anchor", [True, False])
@@ -199,7 +193,7 @@ def test_rls_recovers_linear_map(anchor, forget):
     per_call = 2 if anchor else 1
     torch.testing.assert_close(bank["A"][0, 0], A_true, rtol=0, atol=1e-6)
     np.testing.assert_allclose(_np(bank["A"][0, 0]), _wls(A0, lr.ridge, forget, log), rtol=0, atol=1e-9)
-    assert float(bank["moves"][0, 0]) == 12 * per_call
+    assert float(bank["pairs"][0, 0]) == 12 * per_call
     for k, v in dead.items():  # the dead slot is left alone (R stays the ridge, so it is solvable)
         assert torch.equal(bank[k][:, 1], v), k
     # R, Q are the forgetting-weighted sums (R keeps exactly ridge I underneath)
@@ -238,9 +232,9 @@ def test_rls_forgetting_tracks_a_new_map(anchor):
 # ------------------------------------------------------------------------------------ 3. anchors
 def test_anchor_reobserved_after_eq22_and_moves(plant):
     """Neuron 0 always wins (u_t near w_0, the others far); constant eta_t = 0.5; K = 0.5."""
-    sched = Schedules({"eta_w": [1e-9, 1e-9], "eta_t": [0.5, 0.5], "eta_a": [0.5, 0.5], "sigma": [1.0, 1.0]},
-                      100, "constant")
-    lr = RedundantSOM(Lattice((2, 2, 2)), 1, sched, K=0.5, sigma_sub=0.1, capacity=16, dtype=F64, explore=0.0)
+    sched, n_sched = dict({"eta_w": [1e-9, 1e-9], "eta_t": [0.5, 0.5], "eta_a": [0.5, 0.5], "sigma": [1.0, 1.0]}, schedule="constant"), 100
+    lr = RedundantSOM(1, n_sched, lattice=[2, 2, 2], **sched, K=0.5, sigma_sub=0.1, capacity=16, dtype=F64,
+                      **{**BARE, "explore": 0.0})
     lr.init_state([torch.Generator().manual_seed(0)])
     u0 = torch.tensor([0.1, -0.2, 0.15, -0.1], dtype=F64)
     lr.state["w"][0] = u0 + 10.0
@@ -253,7 +247,7 @@ def test_anchor_reobserved_after_eq22_and_moves(plant):
         out = lr.train_step(float(t[0]), u_t, theta.view(1, 6), up)
         t[0] += 1
         assert int(lr.state["count"][0, 1:].sum()) == 0  # only neuron 0 ever won
-        return float(out["moves"][0]), u_t[0]
+        return float(out["robot_moves"][0]), u_t[0]
 
     def seen(j):
         return up.observe(lr.state["theta"][0, 0, j])[0]
@@ -303,7 +297,7 @@ def seed_runs(plant):
 
 
 def test_explore_streams_per_seed(plant):
-    lr = build_learner(_sc_cfg(), 3, 10, plant.n_joints, "cpu", F64)
+    lr = build_learner("sc", 3, 10, plant.n_joints, "cpu", F64, **_sc_cfg())
     st = _streams(lr, [0, 1, 2], 10)["explore"]
     assert st.shape == (3, 10, 6)
     alone = _streams(lr, [2], 10)["explore"]
@@ -311,7 +305,7 @@ def test_explore_streams_per_seed(plant):
     assert not torch.equal(st[0], st[1])
     big = lr.draw_streams(20000, torch.Generator().manual_seed(0))["explore"]
     assert float(big.std()) == pytest.approx(lr.explore, rel=0.03)  # std = model.explore (normalised)
-    assert lr.explore == OmegaConf.load(SC_YAML).explore
+    assert lr.explore == RedundantSOM.Options().explore
 
 
 def test_batched_seeds_equal_separate_runs(seed_runs):
@@ -319,8 +313,8 @@ def test_batched_seeds_equal_separate_runs(seed_runs):
     for s, single in enumerate(seed_runs["single"]):
         _same_padded_state(batched, s, single, 0, atol=1e-6, what=f"seed {s}")
     st = batched.state
-    assert {"v", "R", "Q", "moves"} <= set(st)
-    assert int(st["count"].max()) > 1 and float(st["moves"].max()) > 10  # the run learnt something
+    assert {"v", "R", "Q", "pairs"} <= set(st)
+    assert int(st["count"].max()) > 1 and float(st["pairs"].max()) > 10  # the run learnt something
     assert not torch.equal(st["A"][0], st["A"][1])
 
 
@@ -364,14 +358,14 @@ def test_bank_growth_equals_large_capacity(plant):
     for lr in (small, big):
         dead = torch.arange(lr.capacity) >= lr.state["count"].unsqueeze(-1)  # [S, L, C]
         assert torch.equal(lr.state["R"][dead], ridge.expand(int(dead.sum()), 4, 4))
-        for k in ("theta", "A", "Q", "v", "moves"):
+        for k in ("theta", "A", "Q", "v", "pairs"):
             assert int(torch.count_nonzero(lr.state[k][dead])) == 0, k
 
 
 # ------------------------------------------------------------------------------------ 6. candidates
 def _hand_sc(**kw):
     """Neuron 3 holds 3 live sub-clusters (slot 3 dead) and is the only live neuron near u."""
-    lr = RedundantSOM(Lattice((2, 2, 2)), 1, Schedules(SCHED, 10), capacity=4, dtype=F64, **kw)
+    lr = RedundantSOM(1, 10, lattice=[2, 2, 2], **SCHED, capacity=4, dtype=F64, **{**BARE, **kw})
     lr.init_state([torch.Generator().manual_seed(0)])
     w = torch.full((8, 4), 5.0, dtype=F64)
     w[3] = torch.tensor([0.1, 0.2, -0.1, 0.0], dtype=F64)
@@ -418,8 +412,8 @@ def test_candidates_anchor_coarse_output():
 ])
 def test_candidates_min_moves(moves, expect):
     lr = _hand_sc(min_moves=50, limit_aware=False)
-    lr.state["moves"][0, 3, :3] = torch.tensor(moves, dtype=F64)
-    lr.state["moves"][0, 3, 3] = 1000.0  # a dead slot never becomes live
+    lr.state["pairs"][0, 3, :3] = torch.tensor(moves, dtype=F64)
+    lr.state["pairs"][0, 3, 3] = 1000.0  # a dead slot never becomes live
     c, _ = lr.candidates(U_HAND)
     assert c.mask[0, 0].tolist() == expect
 
@@ -486,7 +480,7 @@ def test_reach_limit_aware_stays_inside(plant, trained):
     res = lr.reach(u, up, "ma", None, fine_steps=3)
     assert not bool(res.outside.any())
     assert float(res.theta.abs().max()) <= 1.0
-    assert torch.equal(res.moves, torch.full_like(res.moves, 4.0))  # no backtracking: 1 + fine_steps
+    assert torch.equal(res.robot_moves, torch.full_like(res.robot_moves, 4.0))  # no backtracking: 1 + fine_steps
     # the same network without the limit check asks for more than the limits somewhere
     lr.limit_aware = False
     try:
@@ -548,9 +542,9 @@ def test_reach_backtracking(plant, trained):
         torch.testing.assert_close(res.theta[1:, 0], theta, rtol=0, atol=1e-12)
         torch.testing.assert_close(res.v[1:, 0], v, rtol=0, atol=1e-12)
         n_frozen[bt] = int(frozen.sum())
-        assert torch.equal(res.moves[0, ~frozen], moves[~frozen])  # coarse + fine + one per halving
+        assert torch.equal(res.robot_moves[0, ~frozen], moves[~frozen])  # coarse + fine + one per halving
         most = 1 + fine * (2 + bt) if bt else 1 + fine  # halvings, plus the move back of an undone step
-        assert bool((res.moves >= 1 + fine).all()) and bool((res.moves <= most).all())
+        assert bool((res.robot_moves >= 1 + fine).all()) and bool((res.robot_moves <= most).all())
         err = _image_err(res, u)[:, 0]  # [k+1, T]
         grew = err[1:] > err[:-1]
         if bt:  # a step still worse after every halving is undone: the error never grows
@@ -577,8 +571,8 @@ def test_flags_change_the_jacobians(plant):
         assert torch.equal(other.state["count"], base.state["count"])
         assert float((other.state["A"] - base.state["A"]).abs().max()) > 1e-3
     # moves per step: rls with anchors learns from 2 pairs a step, eq26 and rls without anchors from 1
-    assert float(base.state["moves"].sum()) == 2 * float(eq26.state["moves"].sum())
-    assert float(no_anchor.state["moves"].sum()) == float(eq26.state["moves"].sum())
+    assert float(base.state["pairs"].sum()) == 2 * float(eq26.state["pairs"].sum())
+    assert float(no_anchor.state["pairs"].sum()) == float(eq26.state["pairs"].sum())
     # eq26 keeps R, Q at their creation values (ridge I, A R) only through new_subclusters
     live = torch.arange(eq26.capacity) < eq26.state["count"].unsqueeze(-1)
     assert torch.equal(eq26.state["R"][live], eq26.ridge * torch.eye(4, dtype=F64).expand(int(live.sum()), 4, 4))
@@ -588,9 +582,9 @@ def test_flags_change_the_jacobians(plant):
                                           ("ridge", -1e-4), ("explore", -1.0)])
 def test_bad_values_raise_config_error(option, value):
     with pytest.raises(ConfigError, match=option):
-        build_learner(_sc_cfg(**{option: value}), 1, 10, 6, "cpu", F64)
+        build_learner("sc", 1, 10, 6, "cpu", F64, **_sc_cfg(**{option: value}))
     with pytest.raises(ConfigError, match=f"model.{option}"):
-        RedundantSOM(Lattice((2, 2, 2)), 1, Schedules(SCHED, 10), dtype=F64, **{option: value})
+        RedundantSOM(1, 10, lattice=[2, 2, 2], **SCHED, dtype=F64, **{option: value})
 
 
 # ------------------------------------------------------------------------------------ 9. test-time refinements
@@ -682,7 +676,7 @@ def test_ranked_orders_candidates_by_the_criterion():
 
 
 def test_probe_jacobian_matches_autograd(plant):
-    from vmc_torch.learners.base import probe_jacobian
+    from vmc_torch.learners.reach import probe_jacobian
     up = UnitPlant(plant, limiter=False)
     g = torch.Generator().manual_seed(5)
     theta = (torch.rand(7, 6, generator=g, dtype=F64) * 2 - 1) * 0.9
@@ -719,18 +713,18 @@ def test_probe_and_restart_rescue_stalled_reaches(plant):
     err = _image_err(res, u)[:, 0]
     torch.testing.assert_close(err[:2], err0[:2])  # coarse and first fine step: the network's own
     assert float((err[2] / err[1]).max()) < 0.05  # a Newton step on the measured J
-    assert torch.equal(res.moves[0], torch.full((20,), 4.0 + 6, dtype=F64))  # 6 probes each, once
+    assert torch.equal(res.robot_moves[0], torch.full((20,), 4.0 + 6, dtype=F64))  # 6 probes each, once
     assert float(res.theta.abs().max()) <= 1.0 and not bool(res.outside.any())
     lr = hand(restarts=1)
     res = lr.reach(u, up, "ma", None, fine_steps=3)
     second = lr.state["theta"][0, 3, 2]  # MA's next: ||(-0.2, 0.3, 0, 0, 0.4)|| = 0.54 after slot 1's 0.5
     torch.testing.assert_close(res.theta[1, 0], centre.expand(20, 6), rtol=0, atol=0)
     torch.testing.assert_close(res.theta[2:, 0], second.expand(2, 20, 6), rtol=0, atol=1e-12)
-    assert torch.equal(res.moves[0], torch.full((20,), 4.0, dtype=F64))  # a restart is one move
+    assert torch.equal(res.robot_moves[0], torch.full((20,), 4.0, dtype=F64))  # a restart is one move
 
 
 @pytest.mark.parametrize("option,value", [("restarts", -1), ("stall_ratio", 0.0), ("stall_ratio", 1.5),
                                           ("stall_px", -1.0), ("probe", -1), ("probe_step", 0.0)])
 def test_bad_stall_options_raise_config_error(option, value):
     with pytest.raises(ConfigError, match=f"model.{option}"):
-        RedundantSOM(Lattice((2, 2, 2)), 1, Schedules(SCHED, 10), dtype=F64, **{option: value})
+        RedundantSOM(1, 10, lattice=[2, 2, 2], **SCHED, dtype=F64, **{option: value})

@@ -6,22 +6,41 @@ count [S, L] (slot j is live where j < count). Cases I / II(b) / II(c) of step (
 """
 from __future__ import annotations
 
-from dataclasses import replace
-
+from dataclasses import dataclass, replace
 from typing import Dict, List, Optional
 
 import torch
 
 from ..criteria import Candidates, Criterion, choose, condition_number
 from ..errors import ConfigError
-from ..lattice import Lattice, Schedules
-from .base import Learner, UnitPlant, broyden_update, per_seed, uniform
+from .base import Learner, SOMOptions, UnitPlant, broyden_update, per_seed, uniform
 
 A_INIT = ("nearest", "random")
 
 
 def _mv(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     return (M @ v.unsqueeze(-1)).squeeze(-1)
+
+
+@dataclass
+class SubclusterOptions(SOMOptions):
+    """§4.2's options (`model=sc_paper`); Table III: (eta_w, eta_t, eta_a, sigma) = (0.1, 0.5, 0.9, 1.5)."""
+
+    K: float = 1.0  # Eq. (21): creation threshold in normalised joint space (§5.2)
+    sigma_sub: float = 0.1  # sigma_t of the index neighbourhood h_beta_j, Eq. (22)
+    capacity: int = 48  # initial bank size C (grown when needed, never dropped)
+    a_init: str = "nearest"  # a new sub-cluster's A (the paper is silent): nearest | random
+
+    def check(self) -> None:
+        super().check()
+        if not self.K > 0:
+            raise ConfigError(f"model.K must be > 0 (normalised joint distance), got {self.K}")
+        if not self.sigma_sub > 0:
+            raise ConfigError(f"model.sigma_sub must be > 0, got {self.sigma_sub}")
+        if self.capacity < 1:
+            raise ConfigError(f"model.capacity must be >= 1, got {self.capacity}")
+        if self.a_init not in A_INIT:
+            raise ConfigError(f"model.a_init {self.a_init!r} not supported. Available: {', '.join(A_INIT)}")
 
 
 class SubclusterSOM(Learner):
@@ -35,21 +54,12 @@ class SubclusterSOM(Learner):
     """
 
     name = "sc_paper"
+    Options = SubclusterOptions
+    MIN_HEADROOM = 8  # grow the banks when fewer free slots than this are left
 
-    def __init__(self, lattice: Lattice, n_seeds: int, schedules: Schedules, n_joints: int = 6,
-                 K: float = 1.0, sigma_sub: float = 0.1, capacity: int = 48, a_init: str = "nearest",
-                 a_init_scale: float = 0.1, min_headroom: int = 8, device="cpu", dtype=torch.float32):
-        super().__init__(lattice, n_seeds, schedules, n_joints, device, dtype)
-        if not K > 0:
-            raise ConfigError(f"model.K must be > 0 (normalised joint distance), got {K}")
-        if not sigma_sub > 0:
-            raise ConfigError(f"model.sigma_sub must be > 0, got {sigma_sub}")
-        if capacity < 1:
-            raise ConfigError(f"model.capacity must be >= 1, got {capacity}")
-        if a_init not in A_INIT:
-            raise ConfigError(f"model.a_init {a_init!r} not supported. Available: {', '.join(A_INIT)}")
-        self.K, self.sigma_sub, self.capacity = float(K), float(sigma_sub), int(capacity)
-        self.a_init, self.a_init_scale, self.min_headroom = a_init, a_init_scale, int(min_headroom)
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.capacity = int(self.options.capacity)  # grows with the banks
         self._cond: Optional[torch.Tensor] = None  # cache of cond(A) [S, L, C] for criterion mc
 
     def state_shapes(self):
@@ -76,12 +86,12 @@ class SubclusterSOM(Learner):
         self._cond = None
 
     # ------------------------------------------------------------------ capacity
-    def steps_until_check(self, t: int, remaining: int) -> int:
+    def prepare_chunk(self, t: int, remaining: int) -> int:
         """A step adds at most one sub-cluster per seed, so `C - max(count)` steps are safe; grow
         the banks (x1.5) when fewer than min_headroom are left.  One host sync per check."""
         most = int(self.state["count"].max())
-        if self.capacity - most < self.min_headroom:
-            self.grow(max(self.capacity * 3 // 2, most + 2 * self.min_headroom))
+        if self.capacity - most < self.MIN_HEADROOM:
+            self.grow(max(self.capacity * 3 // 2, most + 2 * self.MIN_HEADROOM))
             most = int(self.state["count"].max())
         return min(remaining, self.capacity - most)
 
@@ -144,7 +154,7 @@ class SubclusterSOM(Learner):
         j = torch.where(create, N - 1, beta)
         # robot moves this sample cost: a coarse and a fine move for every sub-cluster (+ extra)
         moves = 2 * N.to(self.dtype) + extra_moves
-        return {"v1": v1[self.seeds, j], "x1": x1[self.seeds, j], "moves": moves}
+        return {"v1": v1[self.seeds, j], "x1": x1[self.seeds, j], "robot_moves": moves}
 
     def new_subclusters(self, bank, new, mu, beta, N, u_t, theta_t) -> None:
         """Fill the slots `new` [S, C] (Case I / II(c)): theta = theta_t, A as `a_init` says."""
@@ -279,3 +289,4 @@ class SubclusterSOM(Learner):
     def subcluster_counts(self) -> torch.Tensor:
         """count [S, L]: N_gamma of every neuron."""
         return self.state["count"]
+

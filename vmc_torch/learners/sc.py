@@ -41,74 +41,113 @@ departs from; the learner only commands the arm and looks (no model Jacobian, no
 """
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from typing import Dict, List
 
 import torch
 
 from ..criteria import Candidates, choose
 from ..errors import ConfigError
-from .base import UnitPlant, free_step, step_into_limits
-from .subcluster import SubclusterSOM, _mv
+from .base import TEST_TIME, UnitPlant
+from .reach import Backtrack, Broyden, LimitAware, Probe, Restarts, StallWatch, free_step, step_into_limits
+from .sc_paper import SubclusterOptions, SubclusterSOM, _mv
 
 JACOBIAN_RULES = ("rls", "eq26")
 
 
+@dataclass
+class SCOptions(SubclusterOptions):
+    """`model=sc`: §4.2's options and each change of the module docstring behind its own flag
+    (README: ablation).  TEST_TIME fields may change on a trained network (evaluate's reach.<option>)."""
+
+    sigma: List[float] = field(default_factory=lambda: [3.0, 0.3])  # Eq. (16): a wide final spread contracts w
+    anchor: bool = True  # Eq. (23) around the sub-cluster's own image anchor v^j
+    jacobian: str = "rls"  # Eq. (26): rls | eq26
+    forget: float = 0.9  # RLS forgetting factor
+    ridge: float = 1e-4  # RLS ridge (normalised px^2)
+    explore: float = 0.05  # Eq. (24): std of the joint perturbation on training fine moves (normalised)
+    online_anchor_eta: float = 0.5  # online learning: anchors learn the plant's bias from coarse errors (0: off)
+    online_anchor_sigma: float = 1.5  # ... over the lattice neighbours, exp(-d^2 / sigma^2)
+    min_moves: int = field(default=50, metadata=TEST_TIME)  # A trained on fewer displacement pairs does not compete
+    anchor_radius: float = field(default=0.05, metadata=TEST_TIME)  # only anchors this near the nearest compete (normalised px; 0: off)
+    max_cond_ratio: float = field(default=2.0, metadata=TEST_TIME)  # only cond(A) <= ratio x the neuron's best competes (0: off)
+    limit_aware: bool = field(default=True, metadata=TEST_TIME)  # keep every output inside the limits
+    backtracks: int = field(default=3, metadata=TEST_TIME)  # halvings of a fine step that made the error worse
+    broyden: bool = field(default=True, metadata=TEST_TIME)  # each reach refines its own A (secant)
+    probe: int = field(default=3, metadata=TEST_TIME)  # a stalled reach measures J by joint probes, up to n times
+    probe_step: float = field(default=0.01, metadata=TEST_TIME)  # ... each probe moves one joint this far (normalised)
+    restarts: int = field(default=0, metadata=TEST_TIME)  # then it moves to the next candidate, up to n times
+    stall_ratio: float = field(default=0.5, metadata=TEST_TIME)  # stalled: a fine step kept more than this of the error
+    stall_px: float = field(default=0.3, metadata=TEST_TIME)  # ... and left more than this (px): above the noise floor
+
+    def check(self) -> None:
+        super().check()
+        if self.jacobian not in JACOBIAN_RULES:
+            raise ConfigError(f"model.jacobian {self.jacobian!r} not supported. Available: {', '.join(JACOBIAN_RULES)}")
+        if not 0 < self.forget <= 1:
+            raise ConfigError(f"model.forget must be in (0, 1], got {self.forget}")
+        if not self.ridge > 0:
+            raise ConfigError(f"model.ridge must be > 0, got {self.ridge}")
+        if not self.explore >= 0:
+            raise ConfigError(f"model.explore must be >= 0 (normalised joint std), got {self.explore}")
+        if self.min_moves < 0 or self.backtracks < 0:
+            raise ConfigError(f"model.min_moves and model.backtracks must be >= 0, got {self.min_moves}, {self.backtracks}")
+        if self.max_cond_ratio < 0 or (0 < self.max_cond_ratio < 1):
+            raise ConfigError(f"model.max_cond_ratio must be 0 (off) or >= 1, got {self.max_cond_ratio}")
+        if self.anchor_radius < 0:
+            raise ConfigError(f"model.anchor_radius must be >= 0 (normalised image units; 0: off), got {self.anchor_radius}")
+        if self.online_anchor_eta < 0 or not self.online_anchor_sigma > 0:
+            raise ConfigError(f"model.online_anchor_eta must be >= 0 and model.online_anchor_sigma > 0, "
+                              f"got {self.online_anchor_eta}, {self.online_anchor_sigma}")
+        if self.restarts < 0 or not 0 < self.stall_ratio <= 1 or not self.stall_px >= 0:
+            raise ConfigError(f"model.restarts must be >= 0, model.stall_ratio in (0, 1] and model.stall_px >= 0, "
+                              f"got {self.restarts}, {self.stall_ratio}, {self.stall_px}")
+        if self.probe < 0 or not 0 < self.probe_step <= 0.5:
+            raise ConfigError(f"model.probe must be >= 0 and model.probe_step in (0, 0.5], got {self.probe}, {self.probe_step}")
+
+
 class RedundantSOM(SubclusterSOM):
     """State adds v [S, L, C, 4] (image anchors), R [S, L, C, 4, 4], Q [S, L, C, 6, 4] (RLS
-    statistics) and moves [S, L, C] (displacement pairs each A^j has learnt from)."""
+    statistics) and pairs [S, L, C] (displacement pairs each A^j has learnt from)."""
 
     name = "sc"
-    BANK = ("theta", "A", "v", "R", "Q", "moves")
+    Options = SCOptions
+    BANK = ("theta", "A", "v", "R", "Q", "pairs")
 
-    def __init__(self, *args, anchor: bool = True, jacobian: str = "rls", forget: float = 0.95,
-                 ridge: float = 1e-4, explore: float = 0.02, min_moves: int = 50, backtracks: int = 3,
-                 limit_aware: bool = True, max_cond_ratio: float = 0.0, broyden: bool = True,
-                 anchor_radius: float = 0.0, online_anchor_eta: float = 0.0, online_anchor_sigma: float = 1.5,
-                 restarts: int = 0, stall_ratio: float = 0.5, stall_px: float = 0.3, probe: int = 0,
-                 probe_step: float = 0.01, **kwargs):
-        super().__init__(*args, **kwargs)
-        if jacobian not in JACOBIAN_RULES:
-            raise ConfigError(f"model.jacobian {jacobian!r} not supported. Available: {', '.join(JACOBIAN_RULES)}")
-        if not 0 < forget <= 1:
-            raise ConfigError(f"model.forget must be in (0, 1], got {forget}")
-        if not ridge > 0:
-            raise ConfigError(f"model.ridge must be > 0, got {ridge}")
-        if not explore >= 0:
-            raise ConfigError(f"model.explore must be >= 0 (normalised joint std), got {explore}")
-        if min_moves < 0 or backtracks < 0:
-            raise ConfigError(f"model.min_moves and model.backtracks must be >= 0, got {min_moves}, {backtracks}")
-        self.anchor, self.jacobian, self.forget, self.ridge = bool(anchor), jacobian, float(forget), float(ridge)
-        self.explore, self.min_moves, self.backtracks = float(explore), int(min_moves), int(backtracks)
-        self.limit_aware = bool(limit_aware)
-        if max_cond_ratio < 0 or (0 < max_cond_ratio < 1):
-            raise ConfigError(f"model.max_cond_ratio must be 0 (off) or >= 1, got {max_cond_ratio}")
-        self.max_cond_ratio = float(max_cond_ratio)
-        self.broyden = bool(broyden)
-        if anchor_radius < 0:
-            raise ConfigError(f"model.anchor_radius must be >= 0 (normalised image units; 0: off), got {anchor_radius}")
-        self.anchor_radius = float(anchor_radius)
-        if online_anchor_eta < 0 or not online_anchor_sigma > 0:
-            raise ConfigError(f"model.online_anchor_eta must be >= 0 and model.online_anchor_sigma > 0, "
-                              f"got {online_anchor_eta}, {online_anchor_sigma}")
-        self.online_anchor_eta, self.online_anchor_sigma = float(online_anchor_eta), float(online_anchor_sigma)
-        if restarts < 0 or not 0 < stall_ratio <= 1 or not stall_px >= 0:
-            raise ConfigError(f"model.restarts must be >= 0, model.stall_ratio in (0, 1] and model.stall_px >= 0, "
-                              f"got {restarts}, {stall_ratio}, {stall_px}")
-        self.restarts, self.stall_ratio, self.stall_px = int(restarts), float(stall_ratio), float(stall_px)
-        if probe < 0 or not 0 < probe_step <= 0.5:
-            raise ConfigError(f"model.probe must be >= 0 and model.probe_step in (0, 0.5], got {probe}, {probe_step}")
-        self.probe, self.probe_step = int(probe), float(probe_step)
+    def reach_parts(self, own_query: bool = True) -> List:
+        """Eq. (28)'s refinements, in the order they act (see vmc_torch.learners.reach); restarts
+        need the learner's own ranked candidates, so a caller's query turns them off."""
+        restarts = self.restarts if own_query else 0
+        parts = []
+        if self.probe or restarts:
+            parts.append(StallWatch(self.stall_ratio, self.stall_px))
+        if self.probe:
+            parts.append(Probe(self.probe, self.probe_step))
+        if self.limit_aware:
+            parts.append(LimitAware())
+        if restarts:
+            parts.append(Restarts(restarts))
+        if self.backtracks:
+            parts.append(Backtrack(self.backtracks))
+        if self.broyden:
+            parts.append(Broyden())
+        return parts
 
     def state_shapes(self):
         S, L, n = self.n_seeds, self.lattice.size, self.n_joints
         return {**super().state_shapes(), "v": (S, L, None, 4), "R": (S, L, None, 4, 4),
-                "Q": (S, L, None, n, 4), "moves": (S, L, None)}
+                "Q": (S, L, None, n, 4), "pairs": (S, L, None)}
+
+    def load_state_dict(self, state) -> None:
+        if "moves" in state and "pairs" not in state:  # checkpoints from before the rename
+            state = {**state, "pairs": state["moves"]}
+        super().load_state_dict(state)
 
     def init_state(self, generators: List[torch.Generator]) -> None:
         super().init_state(generators)
         S, L, C, n = self.n_seeds, self.lattice.size, self.capacity, self.n_joints
         z = lambda *shape: torch.zeros(S, L, C, *shape, device=self.device, dtype=self.dtype)
-        self.state.update(v=z(4), R=self._ridge_eye(S, L, C), Q=z(n, 4), moves=z())
+        self.state.update(v=z(4), R=self._ridge_eye(S, L, C), Q=z(n, 4), pairs=z())
 
     def _ridge_eye(self, *lead) -> torch.Tensor:
         return self.ridge * torch.eye(4, device=self.device, dtype=self.dtype).expand(*lead, 4, 4).clone()
@@ -133,7 +172,7 @@ class RedundantSOM(SubclusterSOM):
         R0 = self._ridge_eye(S, C)
         bank["R"] = torch.where(m.unsqueeze(-1), R0, bank["R"])
         bank["Q"] = torch.where(m.unsqueeze(-1), bank["A"] @ R0, bank["Q"])  # so Q R^-1 = A at creation
-        bank["moves"] = torch.where(new, torch.zeros_like(bank["moves"]), bank["moves"])
+        bank["pairs"] = torch.where(new, torch.zeros_like(bank["pairs"]), bank["pairs"])
 
     def after_clustering(self, bank, h_sub, live, plant: UnitPlant):
         """Re-observe every centre Eq. (22) moved: one robot move each (-> moves [S])."""
@@ -154,7 +193,7 @@ class RedundantSOM(SubclusterSOM):
     def learn_jacobians(self, bank, live, theta0, v0, theta1, v1, lr) -> None:
         if self.jacobian == "eq26":
             super().learn_jacobians(bank, live, theta0, v0, theta1, v1, lr)
-            bank["moves"] = bank["moves"] + live
+            bank["pairs"] = bank["pairs"] + live
             return
         # the displacement pairs of this step's moves: coarse (from the anchor) and fine
         pairs = [(theta1 - theta0, v1 - v0)]
@@ -171,7 +210,7 @@ class RedundantSOM(SubclusterSOM):
         bank["Q"] = torch.where(m, Q_new, Q)
         A_new = torch.linalg.solve(bank["R"], bank["Q"].transpose(-1, -2)).transpose(-1, -2)  # Q R^-1, R symmetric
         bank["A"] = torch.where(live[..., None, None], A_new, bank["A"])
-        bank["moves"] = bank["moves"] + live * len(pairs)
+        bank["pairs"] = bank["pairs"] + live * len(pairs)
 
     # ------------------------------------------------------------------ online learning
     @torch.no_grad()
@@ -205,7 +244,7 @@ class RedundantSOM(SubclusterSOM):
         idx = self.seeds.view(-1, 1)
         mask = c.mask
         if self.min_moves > 0:  # only sub-clusters whose Jacobian has seen enough moves compete
-            trained = mask & (self.state["moves"][idx, mu] >= self.min_moves)
+            trained = mask & (self.state["pairs"][idx, mu] >= self.min_moves)
             mask = torch.where(trained.any(-1, keepdim=True), trained, mask)
         v_anchor = self.state["v"][idx, mu]  # [S, T, C, 4]
         if self.anchor_radius > 0 and self.anchor:  # the linearisation is good near its anchor only

@@ -1,0 +1,268 @@
+"""The library's pipeline: build a plant and a learner from plain values, train S networks (one
+process, or on a CPU a shard of the seeds per core), save and load checkpoints, evaluate on
+isolated targets and track paths.  The entry points (train, evaluate, calibrate) are thin Hydra
+shells over these functions; scripts and tests call them directly.
+
+Random streams: seed s draws its initial conditions from generator 4 s, its training data from
+4 s + 1, its learner's own streams (exploration) from 4 s + 2; sensor noise is one stream for the
+batch, 4 seed_0 + 3.
+"""
+from __future__ import annotations
+
+import multiprocessing
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Dict, List, Mapping, Optional, Sequence
+
+import torch
+
+from . import checkpoint
+from .errors import CheckpointError, ConfigError
+from .learners import Learner, UnitPlant, build_learner, get_learner
+from .metrics import concat_targets, criterion_report, reach_errors
+from .plant import Plant
+from .tasks import isolated_targets, run_isolated
+
+
+def make_plant(robot: Mapping, camera: Mapping, plant: Mapping, device="cpu", dtype=torch.float32) -> Plant:
+    """The plant of a run: robot {urdf, end_link, learned_joints?}, camera {cameras: [...]},
+    plant {box_lo?, box_hi?, noise_px?, round_px?} (plain mappings)."""
+    return Plant.from_config(robot, camera, plant, device=device, dtype=dtype)
+
+
+def model_options(model: Mapping) -> tuple:
+    """A `model` mapping {name, **options} -> (name, options)."""
+    options = dict(model)
+    name = options.pop("name", None)
+    if name is None:
+        raise ConfigError("model needs a name (sc | sc_paper | ksom)")
+    return name, options
+
+
+def seed_generators(seeds: Sequence[int], device, stream: int) -> List[torch.Generator]:
+    """One generator per network: stream 0 = initial conditions, 1 = training data, 2 = the
+    learner's own random streams (exploration), 3 = sensor noise (one for the batch)."""
+    return [torch.Generator(device=device).manual_seed(4 * s + stream) for s in seeds]
+
+
+def make_training_data(plant: Plant, seeds: Sequence[int], n_train: int):
+    """Each seed's own data stream (§4.2 step 2): theta [S, N, 6] rad, x [S, N, 3] m, u [S, N, 4] px."""
+    parts = [plant.sample_workspace(n_train, generator=g) for g in seed_generators(seeds, plant.device, 1)]
+    return tuple(torch.stack([p[i] for p in parts]) for i in range(3))
+
+
+@dataclass
+class Trained:
+    """What `train` returns: the learner (seed axis = the seeds in order), the plant it was
+    trained on, and the seconds spent making data and training (a sharded run: the whole pool,
+    start and join included, less the slowest shard's data)."""
+
+    learner: Learner
+    plant: Plant
+    data_seconds: float
+    train_seconds: float
+
+
+def train(plant: Plant, model: Mapping, seeds: Sequence[int], n_train: int, *, noise_seed: Optional[int] = None,
+          workers: int = 0, log_dir: Optional[Path] = None, log_every: int = 500, progress: bool = False) -> Trained:
+    """Train one network per seed on its own data stream of n_train samples.
+
+    model: {name, **options} (see each learner's Options); noise_seed: the sensor-noise stream's
+    seed (default seeds[0]); workers: processes on a CPU (0 = auto: one per core for more than 2
+    seeds, see shard_seeds); log_dir: TensorBoard events into log_dir/tb/seed_<k> (None: none)."""
+    seeds = list(seeds)
+    noise_seed = seeds[0] if noise_seed is None else noise_seed
+    shards = shard_seeds(seeds, workers, plant.device)
+    if len(shards) == 1:
+        return _train_batch(plant, model, seeds, n_train, noise_seed, log_dir, log_every, progress)
+    t0 = time.perf_counter()
+    _FORKED.update(plant=plant, model=dict(model), n_train=n_train, noise_seed=noise_seed, log_dir=log_dir,
+                   log_every=log_every)
+    try:  # fork: the workers share the plant as it is (nothing is re-imported or pickled)
+        with multiprocessing.get_context("fork").Pool(len(shards)) as pool:
+            parts = pool.starmap(_train_shard, [(sh, progress and i == 0) for i, sh in enumerate(shards)])
+    finally:
+        _FORKED.clear()
+    learner = join_seeds(plant, model, n_train, shards, [p[0] for p in parts])
+    learner.robot_moves_per_sample = torch.cat([p[1] for p in parts]).to(plant.device)
+    data_seconds = max(p[2] for p in parts)
+    return Trained(learner, plant, data_seconds, time.perf_counter() - t0 - data_seconds)
+
+
+def shard_seeds(seeds: Sequence[int], workers: int, device) -> List[List[int]]:
+    """The seeds each training process takes: all in one pass, or on a CPU with more than 2 seeds
+    one contiguous shard per core (`workers`, 0 = auto; a torch step on small tensors uses one core)."""
+    seeds = list(seeds)
+    S = len(seeds)
+    n = workers or (min(os.cpu_count() or 1, S) if S > 2 else 1)
+    n = 1 if torch.device(device).type != "cpu" else min(n, S)
+    size = -(-S // n)
+    return [seeds[i:i + size] for i in range(0, S, size)]
+
+
+def join_seeds(plant: Plant, model: Mapping, n_train: int, shards: Sequence[Sequence[int]],
+               states: Sequence[Dict[str, torch.Tensor]]) -> Learner:
+    """One learner from the states of shards of seeds, joined along the seed axis (padded banks
+    grown to the largest capacity first)."""
+    name, options = model_options(model)
+    parts = []
+    for sh, state in zip(shards, states):
+        lr = build_learner(name, len(sh), n_train, plant.n_joints, plant.device, plant.dtype, **options)
+        lr.load_state_dict(state)
+        parts.append(lr)
+    if hasattr(parts[0], "grow"):
+        capacity = max(lr.capacity for lr in parts)
+        for lr in parts:
+            lr.grow(capacity)
+    joined = build_learner(name, sum(len(sh) for sh in shards), n_train, plant.n_joints, plant.device, plant.dtype,
+                           **options)
+    joined.load_state_dict({k: torch.cat([lr.state[k] for lr in parts]) for k in parts[0].state})
+    return joined
+
+
+_FORKED: Dict = {}  # what the forked shard workers read (set just before the pool starts)
+
+
+def _train_shard(seeds, progress):
+    """A worker process: one shard of the seeds, one torch thread -> (state on the CPU, robot
+    moves per sample, data seconds)."""
+    torch.set_num_threads(1)
+    torch.set_flush_denormal(True)
+    a = _FORKED
+    out = _train_batch(a["plant"], a["model"], seeds, a["n_train"], a["noise_seed"], a["log_dir"], a["log_every"],
+                       progress)
+    return ({k: v.cpu() for k, v in out.learner.state_dict().items()}, out.learner.robot_moves_per_sample.cpu(),
+            out.data_seconds)
+
+
+def _train_batch(plant, model, seeds, n_train, noise_seed, log_dir, log_every, progress) -> Trained:
+    """Data, then every seed of `seeds` trained in one pass (per-seed TensorBoard scalars)."""
+    from .tb import RunLogger
+
+    device = plant.device
+    name, options = model_options(model)
+    t0 = time.perf_counter()
+    theta, x, u = make_training_data(plant, seeds, n_train)
+    data_seconds = time.perf_counter() - t0
+    learner = build_learner(name, len(seeds), n_train, plant.n_joints, device, plant.dtype, **options)
+    learner.init_state(seed_generators(seeds, device, 0))
+    norm = plant.normaliser
+    uplant = UnitPlant(plant, limiter=learner.limiter, generator=seed_generators([noise_seed], device, 3)[0])
+    logger = RunLogger(log_dir, seeds) if log_dir is not None else None
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_train, desc=f"train {name} x{len(seeds)}", unit="step", mininterval=1.0)
+    t0 = time.perf_counter()
+    per_seed = [learner.draw_streams(n_train, g) for g in seed_generators(seeds, device, 2)]
+    streams = {k: torch.stack([p[k] for p in per_seed]) for k in (per_seed[0] if per_seed else {})}
+    on_log = (lambda t, means: logger.train_scalars(t, means, learner)) if logger is not None else None
+    learner.fit(norm.u_to_unit(u), norm.theta_to_unit(theta), uplant, x_train=x, streams=streams,
+                on_log=on_log, log_every=log_every, progress=bar)
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    train_seconds = time.perf_counter() - t0
+    if bar is not None:
+        bar.close()
+    if logger is not None:
+        logger.close()
+    return Trained(learner, plant, data_seconds, train_seconds)
+
+
+# ------------------------------------------------------------------------------------ checkpoints
+def save(path: Path, learner: Learner, plant: Plant, seeds: Sequence[int], config: Mapping) -> None:
+    """A checkpoint: the learner's tensors, with the run's config (plain), seeds and the plant's
+    fingerprint in the metadata."""
+    meta = {"model": learner.name, "lattice": list(learner.options.lattice), "n_seeds": learner.n_seeds,
+            "seeds": list(seeds), "step": learner.n_train, "plant": checkpoint.plant_fingerprint(plant),
+            "config": dict(config)}
+    checkpoint.save(path, learner.state_dict(), meta)
+
+
+@dataclass
+class Loaded:
+    """A checkpoint rebuilt: the learner, the plant it was trained on, the metadata, and the
+    training run's config (plain mappings)."""
+
+    learner: Learner
+    plant: Plant
+    meta: Dict
+    config: Dict
+
+
+def load(path, device="cpu", dtype=torch.float32, reach: Optional[Mapping] = None) -> Loaded:
+    """The learner and plant of a checkpoint; `reach` {option: value} changes the learner's
+    test-time options (Learner.test_time_options) from what it was trained with."""
+    tensors, meta = checkpoint.load(path)
+    try:
+        config = meta["config"]
+        model = dict(config["model"])
+        name = model.pop("name")
+        cls = get_learner(name)
+        known = {f for f in cls.Options.__dataclass_fields__}
+        options = {k: v for k, v in model.items() if k in known}  # older checkpoints kept every learner's fields
+        for key, value in (reach or {}).items():
+            if key not in cls.test_time_options():
+                raise ConfigError(f"reach.{key} is not a test-time option of model={name}. "
+                                  f"Available: {', '.join(cls.test_time_options()) or 'none'}")
+            options[key] = value
+        plant = make_plant(config["robot"], config["camera"], config.get("plant", {}), device=device, dtype=dtype)
+        learner = build_learner(name, meta["n_seeds"], config["data"]["n_train"], plant.n_joints, device, dtype,
+                                **options)
+    except (KeyError, TypeError, AttributeError) as err:
+        raise CheckpointError(f"checkpoint {str(path)!r} has a config this version cannot read ({err!r})") from None
+    checkpoint.check_compatible(meta, fingerprint=checkpoint.plant_fingerprint(plant), path=str(path))
+    learner.load_state_dict(tensors)
+    return Loaded(learner, plant, meta, config)
+
+
+# ------------------------------------------------------------------------------------ evaluation
+def evaluate_isolated(learner: Learner, plant: Plant, n_test: int, criteria: Sequence, fine_steps: int,
+                      seed: int = 12345, chunk: int = 8192, limiter: Optional[bool] = None,
+                      noise_seed: Optional[int] = None) -> Dict[str, Dict[str, torch.Tensor]]:
+    """§5.3.1: n_test random reachable targets (the same for every seed: `seed`), every criterion,
+    coarse + fine_steps fine moves -> {criterion: reach_errors dict of [k+1, S, T]}."""
+    g = torch.Generator(device=plant.device).manual_seed(seed)
+    targets = isolated_targets(plant, n_test, g)
+    noise = None if noise_seed is None else torch.Generator(device=plant.device).manual_seed(noise_seed)
+    uplant = UnitPlant(plant, limiter=learner.limiter if limiter is None else limiter, generator=noise)
+    return run_isolated(learner, uplant, targets, list(criteria), fine_steps, chunk)
+
+
+def reports(errors: Mapping[str, Mapping[str, torch.Tensor]], report_step: int) -> Dict[str, Dict]:
+    """{criterion: results.json block} (DESIGN.md schema)."""
+    return {c: criterion_report(e, report_step) for c, e in errors.items()}
+
+
+def track(learner: Learner, uplant: UnitPlant, points: torch.Tensor, criterion, fine_steps: int, online: bool,
+          neighbourhood: bool, sigma: float = 1.0):
+    """Follow the points [P, 3] m in order (§5.3.2-5.3.3): each query starts where the arm was left
+    (lazy arm) — the first from the zero configuration — with optional online learning.
+    -> (reach_errors dict of [k+1, S, P], final theta [S, P, 6] rad)."""
+    plant, norm = uplant.plant, uplant.norm
+    S = learner.n_seeds
+    x = points.to(device=plant.device, dtype=plant.dtype)
+    u_px = plant.project(x)
+    u_all = norm.u_to_unit(u_px)
+    theta_c = norm.theta_to_unit(torch.zeros(S, 1, plant.n_joints, device=plant.device, dtype=plant.dtype))
+    query = None
+    if neighbourhood and hasattr(learner, "query_neighbourhood"):
+        query = lambda uu, crit, tc: learner.query_neighbourhood(uu, crit, tc, sigma=sigma)
+    parts, finals = [], []
+    for p in range(x.shape[0]):  # a trajectory is sequential: each point starts from the last
+        u = u_all[p].expand(S, 1, -1)
+        result = learner.reach(u, uplant, criterion, theta_c, fine_steps, query=query)
+        if online:
+            learner.adapt(u, result, uplant, criterion, theta_c)
+        parts.append(reach_errors(result, x[p:p + 1], u_px[p:p + 1], norm.u_half))
+        theta_c = result.theta[-1]
+        finals.append(theta_c)
+    errors = concat_targets(parts)
+    return errors, norm.theta_from_unit(torch.cat(finals, dim=1))
+
+
+__all__ = ["make_plant", "model_options", "seed_generators", "make_training_data", "Trained", "train",
+           "shard_seeds", "join_seeds", "save", "Loaded", "load", "evaluate_isolated", "reports", "track"]
