@@ -17,6 +17,9 @@ hydra:
     dir: outputs/${model.name}/${now:%Y-%m-%d_%H-%M-%S}
   sweep:
     dir: multirun/${model.name}/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: seed=${seed}
+    subdir: ${hydra.job.override_dirname}  # e.g. model.explore=0.05,seed=3: one folder per job
   job:
     chdir: false
+    config:
+      override_dirname:
+        exclude_keys: [hydra/launcher, log.progress, log.figures, log.tensorboard, log.every]

@@ -205,3 +205,37 @@ def test_seed_shards_in_worker_processes_equal_one_batch(tmp_path, model):
             assert torch.equal(states[0][k], states[1][k]), k
     if model == "sc":
         assert states[0]["theta"].shape[2] > 4  # the banks grew
+
+
+@pytest.mark.parametrize("override,needle", [
+    ("model.nosuch=1", "error: model.nosuch is not an option of model=sc. Available: lattice,"),
+    ("model.K=1", None),  # sc has K
+])
+def test_unknown_model_option_is_one_line(tmp_path, override, needle):
+    proc = run("vmc_torch.train", ["model=ksom", override, f"hydra.run.dir={tmp_path}"] if needle is None
+               else [override, f"hydra.run.dir={tmp_path}"], tmp_path)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1
+    assert lines[0].startswith(needle or "error: model.K is not an option of model=ksom. Available: lattice,")
+
+
+def test_unknown_reach_option_is_one_line(tiny_run, tmp_path):
+    proc = run("vmc_torch.evaluate", [f"checkpoint={tiny_run[0] / 'checkpoint.safetensors'}", "reach.nosuch=1",
+                                      f"hydra.run.dir={tmp_path}"], tmp_path)
+    assert proc.returncode == 2 and proc.stderr.strip().splitlines() == [
+        "error: reach.nosuch is not a test-time option. Available: " + ", ".join(config.ReachConf.__dataclass_fields__)]
+
+
+@pytest.mark.parametrize("launcher", ["joblib", "submitit_local"])
+def test_sweep_writes_one_result_per_job_and_aggregates(tmp_path, launcher):
+    """-m seed=0,1 with a launcher: one results.json per job, gathered by vmc_torch.aggregate."""
+    sweep = tmp_path / "sweep"
+    proc = run("vmc_torch.train", ["-m"] + TINY + ["seed=0,1", f"hydra/launcher={launcher}", f"hydra.sweep.dir={sweep}",
+                                          "log.tensorboard=false", "eval.criteria=[la]"], tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    results = sorted(sweep.rglob("results.json"))
+    assert len(results) == 2 and {json.loads(p.read_text())["seeds"][0] for p in results} == {0, 1}
+    proc = run("vmc_torch.aggregate", [str(sweep)], tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    table = (sweep / "aggregate.md").read_text()
+    assert "| sc | isolated | la |" in table and "| 2 | 2 |" in table  # 2 runs, 2 seeds pooled

@@ -378,21 +378,10 @@ def make_calibration_data(plant, n: int, generator: torch.Generator | None = Non
     plant's dtype and device. Reproducible from `generator` (on the plant's device)."""
     if isinstance(n, bool) or int(n) != n or n < 1:
         raise DataError(f"make_calibration_data needs n >= 1 points, got {n}")
-    n = int(n)
     noise = plant.noise if noise is None else noise
     cams = list(plant.rig.cameras)
-    kept, total, draws = [], 0, 0
-    while total < n:
-        theta = plant.sample_joints(chunk, generator)
-        x = plant.position(theta)
-        keep = plant.rig.visible(x)
-        kept.append(x[keep])
-        total += kept[-1].shape[0]
-        draws += chunk
-        if total == 0 and draws >= 64 * chunk:
-            raise DataError("make_calibration_data: no joint draw puts the end effector in both "
-                            "images; check the camera rig")
-    xw = torch.cat(kept)[:n]
+    _, xw = plant.sample_where(n, plant.rig.visible, generator, chunk, "puts the end effector in both images",
+                               "make_calibration_data")
     with torch.no_grad():
         uv = torch.stack([c.project(xw) for c in cams])  # [2, n, 2]
     if noise.std_px > 0:

@@ -123,12 +123,7 @@ def _vec3(cam: str, key: str, v: Any) -> tuple[float, float, float]:
 
 
 def _to_mapping(d: Any, what: str) -> Mapping:
-    try:  # an OmegaConf DictConfig is fine as is, but plain containers are easier to inspect
-        from omegaconf import DictConfig, ListConfig, OmegaConf
-        if isinstance(d, (DictConfig, ListConfig)):
-            d = OmegaConf.to_container(d, resolve=True)
-    except ImportError:  # pragma: no cover
-        pass
+    """Plain mappings only (the entry points convert their Hydra config)."""
     if not isinstance(d, Mapping):
         raise CameraError(f"{what} must be a mapping, got {type(d).__name__}")
     return d

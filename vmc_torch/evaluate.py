@@ -70,6 +70,7 @@ def main(cfg) -> None:
             write_trajectory(run_dir / f"trajectory_{name}_{c}.csv", points, errors, theta, plant, meta["seeds"])
     results = {"model": meta["model"], "n_seeds": meta["n_seeds"], "seeds": meta["seeds"],
                "n_train": meta["step"], "device": str(device), "checkpoint": str(cfg.checkpoint),
+               "plant": meta["plant"], "n_test": cfg.n_test if name == "isolated" else None,
                "online": bool(cfg.online), "neighbourhood": bool(cfg.neighbourhood), "reach": reach,
                "eval_seconds": time.perf_counter() - t0, "tasks": {name: report}}
     (run_dir / "results.json").write_text(json.dumps(results, indent=2))

@@ -194,18 +194,8 @@ def calibration_data(true_plant: Plant, model: Plant, n: int, generator: Optiona
     Returns xw [n, 3] m, uv [2, n, 2] px (camera k in uv[k])."""
     if world not in ("model", "true"):
         raise ConfigError(f"calibration world must be 'model' or 'true', got {world!r}")
-    kept, total = [], 0
-    for _ in range(256):
-        theta = true_plant.sample_joints(chunk, generator)
-        keep = true_plant.rig.visible(true_plant.position(theta))
-        kept.append(theta[keep])
-        total += kept[-1].shape[0]
-        if total >= n:
-            break
-    if total < n:
-        raise ConfigError("calibration_data: too few joint draws put the LED in both true images")
-    theta = torch.cat(kept)[:n]
-    x_true = true_plant.position(theta)
+    theta, x_true = true_plant.sample_where(n, true_plant.rig.visible, generator, chunk,
+                                            "puts the LED in both true images", "calibration_data")
     with torch.no_grad():
         uv = torch.stack([c.project(x_true) for c in true_plant.rig.cameras])  # [2, n, 2]
     uv = true_plant.add_noise(uv, generator)

@@ -15,7 +15,7 @@ from typing import Dict
 import torch
 from omegaconf import OmegaConf
 
-from . import pipeline
+from . import checkpoint, pipeline
 from .cli import entry_point, start_run
 from .config import validate_train_app
 from .metrics import criteria_distance
@@ -64,6 +64,7 @@ def main(cfg) -> None:
 
     results = {"model": learner.name, "n_seeds": cfg.n_seeds, "seeds": seeds, "n_train": cfg.data.n_train,
                "n_test": ev.n_test, "device": str(device), "dtype": cfg.dtype,
+               "plant": checkpoint.plant_fingerprint(plant),
                "train_seconds": run.train_seconds, "data_seconds": run.data_seconds, "eval_seconds": eval_seconds,
                "mm_per_px": plant.rig.mm_per_px((plant.box_lo + plant.box_hi) / 2),
                # what the learner cost a real robot: plant observations (moves) per training sample

@@ -21,9 +21,10 @@ class UnitPlant:
     """The plant in the learners' units: theta in [-1, 1] at the joint limits, u in [-1, 1] inside
     the images (paper §5.1). `limiter=True` clamps every command to the limits (a hard limiter)."""
 
-    def __init__(self, plant, limiter: bool = True, generator: Optional[torch.Generator] = None):
+    def __init__(self, plant, limiter: bool = True, generator: Optional[torch.Generator] = None, normaliser=None):
         self.plant = plant
-        self.norm = plant.normaliser
+        # the network's units: the plant's own, or (deployed on another plant) those it was trained in
+        self.norm = plant.normaliser if normaliser is None else normaliser
         self.limiter = limiter
         # sensor-noise stream, if the plant has noise: one stream for the whole batch of seeds
         # (a per-seed stream would need a loop over seeds inside the step), so with noise on,
@@ -140,7 +141,7 @@ class Learner:
         return [f.name for f in fields(cls.Options) if f.metadata.get("test_time")]
 
     def with_options(self, **changes) -> "Learner":
-        """A learner with the same state (shared, not copied) and some options changed."""
+        """A learner with a copy of this one's state and some options changed."""
         other = type(self)(self.n_seeds, self.n_train, self.n_joints, self.device, self.dtype,
                            **{**asdict(self.options), **changes})
         other.load_state_dict(self.state)

@@ -152,22 +152,28 @@ class Plant:
         Returns theta [n, n_joints] rad, x [n, 3] m, u [n, 4] px (u observed: with sensor noise if
         configured). Reproducible from `generator` (on the plant's device).
         """
-        if int(n) != n or n < 1:
-            raise ConfigError(f"sample_workspace needs n >= 1 samples, got {n}")
+        theta, x = self.sample_where(n, self.valid, generator, chunk, "lands in the box and both images",
+                                     "sample_workspace")
+        return theta, x, self.add_noise(self.view.project(x), generator)
+
+    def sample_where(self, n: int, keep, generator: torch.Generator | None = None, chunk: int = 1 << 18,
+                     what: str = "is kept", caller: str = "sample_where"):
+        """The rejection sampler every data source uses: joint draws uniform within the limits,
+        kept where keep(x [m, 3] m) -> [m] bool, until n are kept: theta [n, n_joints] rad, x [n, 3] m.
+        Reproducible from `generator`; refuses (one line) when 64 chunks keep nothing."""
+        if isinstance(n, bool) or int(n) != n or n < 1:
+            raise ConfigError(f"{caller} needs n >= 1 samples, got {n}")
         kept_theta, kept_x, total = [], [], 0
         while total < n:  # data generation, not a train step: one host sync per chunk is fine
             theta = self.sample_joints(chunk, generator)
             x = self.position(theta)
-            keep = self.valid(x)
-            kept_theta.append(theta[keep])
-            kept_x.append(x[keep])
+            mask = keep(x)
+            kept_theta.append(theta[mask])
+            kept_x.append(x[mask])
             total += kept_theta[-1].shape[0]
             if total == 0 and len(kept_theta) >= 64:
-                raise ConfigError("sample_workspace: no joint draw lands in the box and both images; "
-                                  "check the camera rig and the plant box")
-        theta = torch.cat(kept_theta)[:n]
-        x = torch.cat(kept_x)[:n]
-        return theta, x, self.add_noise(self.view.project(x), generator)
+                raise ConfigError(f"{caller}: no joint draw {what}; check the camera rig and the plant box")
+        return torch.cat(kept_theta)[:int(n)], torch.cat(kept_x)[:int(n)]
 
     def workspace_fraction(self, n_draws: int = 200_000, generator: torch.Generator | None = None) -> float:
         """Fraction of uniform joint draws that land in the box and in both images."""
