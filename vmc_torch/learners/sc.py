@@ -21,14 +21,11 @@ departs from; the learner only commands the arm and looks (no model Jacobian, no
   and undone if it is still worse (the arm goes back), so the image error never grows.
 - broyden (Eq. 28): each reach refines its own copy of the chosen A from every fine move it tries
   (Broyden's secant update), so repeated fine steps converge instead of stalling where A was
-  never excited; the network is not changed. (Learning from the coarse move off the anchor too
-  was tried: it cost a little at one fine step and gained nothing later.)
+  never excited; the network is not changed.
 - online_anchor_eta (§5.2's online fine-tuning): while solving online, the anchors also learn the
   deployed plant's bias from each coarse move's error (see `adapt`); 0 turns it off.
 - probe, restarts (Eq. 28): a reach is stalled when its fine step kept more than stall_ratio of an
-  image error above stall_px. The targets that never converged (about 1 %, nearly all of the mean
-  after 5 fine steps) were pinned on a joint limit in the chosen branch (about half) or started
-  from a linearisation that does not hold where the coarse move landed. A stalled reach first
+  image error above stall_px. A stalled reach first
   measures the image Jacobian J where it is, by one small move of each joint (6 robot moves), and
   continues with A = pinv(J) over the joints not on a limit, keeping its branch (up to `probe`
   times); after that it moves to the criterion's next candidate (its coarse output, Eq. 27)
