@@ -121,6 +121,19 @@ class TaskConf:
 
 
 @dataclass
+class ImperfectConf:
+    """deploy=imperfect: the seeded lab-sized errors of vmc_torch.imperfect.make_true_plant."""
+
+    link_mm: float = 3.0  # each non-zero D-H offset d_i off by +-link_mm
+    joint_offset_deg: float = 1.0  # each joint's zero off by +-joint_offset_deg
+    camera_shift_mm: float = 5.0  # each camera's tx, ty, tz off by +-camera_shift_mm
+    camera_rot_deg: float = 0.3  # each camera's rx, ry, rz off by +-camera_rot_deg
+    noise_px: float = 0.3  # Gaussian centroid noise
+    round_px: bool = True  # measurements rounded to whole pixels
+    seed: int = 1234  # the signs of the errors
+
+
+@dataclass
 class EvaluateApp:
     """`python -m vmc_torch.evaluate checkpoint=PATH task=...`."""
 
@@ -140,6 +153,11 @@ class EvaluateApp:
     device: str = "cpu"
     dtype: str = "float32"
     threads: int = 1  # torch CPU threads
+    deploy: str = "none"  # none: the plant it was trained on | imperfect: a seeded true plant with lab errors
+    imperfect: ImperfectConf = field(default_factory=ImperfectConf)
+
+
+DEPLOY = ("none", "imperfect")
 
 
 def register() -> None:
@@ -209,6 +227,8 @@ def validate_evaluate_app(cfg) -> None:
         check_positive("task.n_points", cfg.task.n_points, minimum=2)
     if not cfg.sigma > 0:
         raise ConfigError(f"sigma must be > 0, got {cfg.sigma}")
+    if cfg.deploy not in DEPLOY:
+        raise ConfigError(f"deploy {cfg.deploy!r} not supported. Available: {', '.join(DEPLOY)}")
 
 
 register()

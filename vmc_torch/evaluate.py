@@ -19,6 +19,7 @@ from omegaconf import OmegaConf
 from . import pipeline
 from .cli import entry_point, start_run
 from .config import validate_evaluate_app
+from .imperfect import make_true_plant
 from .learners import UnitPlant
 from .tasks import csv_points, ellipse_points, line_points
 from .train import print_table
@@ -47,15 +48,22 @@ def main(cfg) -> None:
     reach = {k: v for k, v in OmegaConf.to_container(cfg.reach).items() if v is not None}
     loaded = pipeline.load(cfg.checkpoint, device, dtype, reach)
     learner, plant, meta = loaded.learner, loaded.plant, loaded.meta
+    trained_on = plant
+    deploy = {"plant": cfg.deploy}
+    if cfg.deploy == "imperfect":  # run where it was not trained: the network keeps its own units
+        imp = OmegaConf.to_container(cfg.imperfect)
+        plant = make_true_plant(plant, generator=torch.Generator().manual_seed(imp.pop("seed")), **imp)
+        deploy.update(plant.imperfection, seed=cfg.imperfect.seed)
     limiter = learner.limiter if cfg.limiter is None else cfg.limiter
-    uplant = UnitPlant(plant, limiter=limiter, generator=torch.Generator(device=device).manual_seed(cfg.seed))
+    uplant = UnitPlant(plant, limiter=limiter, generator=torch.Generator(device=device).manual_seed(cfg.seed),
+                       normaliser=trained_on.normaliser)
     criteria = [cfg.criterion] if cfg.criterion else list(loaded.config["eval"]["criteria"])
     name = cfg.task.name
     t0 = time.perf_counter()
     report = {}
     if name == "isolated":
         errors = pipeline.evaluate_isolated(learner, plant, cfg.n_test, criteria, cfg.fine_steps, cfg.seed, cfg.chunk,
-                                            limiter=limiter, noise_seed=cfg.seed)
+                                            limiter=limiter, noise_seed=cfg.seed, normaliser=trained_on.normaliser)
         report = pipeline.reports(errors, cfg.report_step)
     else:
         points = TRAJECTORIES[name](cfg, plant)
@@ -71,7 +79,7 @@ def main(cfg) -> None:
     results = {"model": meta["model"], "n_seeds": meta["n_seeds"], "seeds": meta["seeds"],
                "n_train": meta["step"], "device": str(device), "checkpoint": str(cfg.checkpoint),
                "plant": meta["plant"], "n_test": cfg.n_test if name == "isolated" else None,
-               "online": bool(cfg.online), "neighbourhood": bool(cfg.neighbourhood), "reach": reach,
+               "online": bool(cfg.online), "neighbourhood": bool(cfg.neighbourhood), "reach": reach, "deploy": deploy,
                "eval_seconds": time.perf_counter() - t0, "tasks": {name: report}}
     (run_dir / "results.json").write_text(json.dumps(results, indent=2))
     print_table(report, run_dir, name, tensorboard=False)

@@ -108,7 +108,7 @@ def join_seeds(plant: Plant, model: Mapping, n_train: int, shards: Sequence[Sequ
     grown to the largest capacity first)."""
     name, options = model_options(model)
     parts = []
-    for sh, state in zip(shards, states):
+    for sh, state in zip(shards, states):  # (a model-based learner has no state: shards of nothing)
         lr = build_learner(name, len(sh), n_train, plant.n_joints, plant.device, plant.dtype, **options)
         lr.load_state_dict(state)
         parts.append(lr)
@@ -143,11 +143,15 @@ def _train_batch(plant, model, seeds, n_train, noise_seed, log_dir, log_every, p
 
     device = plant.device
     name, options = model_options(model)
+    learner = build_learner(name, len(seeds), n_train, plant.n_joints, device, plant.dtype, **options)
+    learner.init_state(seed_generators(seeds, device, 0))
+    if learner.model_based:  # plans with the model: nothing to learn, no data
+        learner.set_model(plant)
+        learner.fit()
+        return Trained(learner, plant, 0.0, 0.0)
     t0 = time.perf_counter()
     theta, x, u = make_training_data(plant, seeds, n_train)
     data_seconds = time.perf_counter() - t0
-    learner = build_learner(name, len(seeds), n_train, plant.n_joints, device, plant.dtype, **options)
-    learner.init_state(seed_generators(seeds, device, 0))
     norm = plant.normaliser
     uplant = UnitPlant(plant, limiter=learner.limiter, generator=seed_generators([noise_seed], device, 3)[0])
     logger = RunLogger(log_dir, seeds) if log_dir is not None else None
@@ -176,7 +180,7 @@ def _train_batch(plant, model, seeds, n_train, noise_seed, log_dir, log_every, p
 def save(path: Path, learner: Learner, plant: Plant, seeds: Sequence[int], config: Mapping) -> None:
     """A checkpoint: the learner's tensors, with the run's config (plain), seeds and the plant's
     fingerprint in the metadata."""
-    meta = {"model": learner.name, "lattice": list(learner.options.lattice), "n_seeds": learner.n_seeds,
+    meta = {"model": learner.name, "lattice": list(getattr(learner.options, "lattice", [])), "n_seeds": learner.n_seeds,
             "seeds": list(seeds), "step": learner.n_train, "plant": checkpoint.plant_fingerprint(plant),
             "config": dict(config)}
     checkpoint.save(path, learner.state_dict(), meta)
@@ -216,19 +220,23 @@ def load(path, device="cpu", dtype=torch.float32, reach: Optional[Mapping] = Non
         raise CheckpointError(f"checkpoint {str(path)!r} has a config this version cannot read ({err!r})") from None
     checkpoint.check_compatible(meta, fingerprint=checkpoint.plant_fingerprint(plant), path=str(path))
     learner.load_state_dict(tensors)
+    if learner.model_based:
+        learner.set_model(plant)
     return Loaded(learner, plant, meta, config)
 
 
 # ------------------------------------------------------------------------------------ evaluation
 def evaluate_isolated(learner: Learner, plant: Plant, n_test: int, criteria: Sequence, fine_steps: int,
                       seed: int = 12345, chunk: int = 8192, limiter: Optional[bool] = None,
-                      noise_seed: Optional[int] = None) -> Dict[str, Dict[str, torch.Tensor]]:
-    """§5.3.1: n_test random reachable targets (the same for every seed: `seed`), every criterion,
-    coarse + fine_steps fine moves -> {criterion: reach_errors dict of [k+1, S, T]}."""
+                      noise_seed: Optional[int] = None, normaliser=None) -> Dict[str, Dict[str, torch.Tensor]]:
+    """§5.3.1: n_test random reachable targets of `plant` (the same for every seed: `seed`), every
+    criterion, coarse + fine_steps fine moves -> {criterion: reach_errors dict of [k+1, S, T]}.
+    normaliser: the network's units when `plant` is not the one it was trained on (deployment)."""
     g = torch.Generator(device=plant.device).manual_seed(seed)
     targets = isolated_targets(plant, n_test, g)
     noise = None if noise_seed is None else torch.Generator(device=plant.device).manual_seed(noise_seed)
-    uplant = UnitPlant(plant, limiter=learner.limiter if limiter is None else limiter, generator=noise)
+    uplant = UnitPlant(plant, limiter=learner.limiter if limiter is None else limiter, generator=noise,
+                       normaliser=normaliser)
     return run_isolated(learner, uplant, targets, list(criteria), fine_steps, chunk)
 
 

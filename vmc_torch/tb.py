@@ -47,7 +47,7 @@ class RunLogger:
 
         figs = {}
         state = {k: v.detach().cpu() for k, v in learner.state_dict().items()}
-        if figures_on:
+        if figures_on and "w" in state:  # a lattice learner
             figs["lattice/input_space"] = figures.lattice_input_space(state["w"][0])
             if "count" in state:
                 live = torch.arange(state["theta"].shape[2]) < state["count"][0].unsqueeze(-1)
@@ -55,6 +55,7 @@ class RunLogger:
                 figs["sc/subcluster_histogram"] = figures.subcluster_histogram(state["count"][0])
             else:
                 figs["lattice/joint_space"] = figures.lattice_joint_space(state["theta"][0])
+        if figures_on:
             figs["eval/isolated/error_by_step"] = figures.error_by_step(report)
             out = self.run_dir / "figures"
             out.mkdir(exist_ok=True)

@@ -77,6 +77,8 @@ def main(cfg) -> None:
                                   "dead_neurons": float((counts == 0).to(torch.float64).mean())}
     if learner.name == "ksom":
         results["criteria_note"] = "the standard SOM keeps one answer per target: every criterion gives the same"
+    if learner.name == "ibvs":
+        results["criteria_note"] = "model-based IK: la starts from the current configuration, ma from zero with a null-space pull; mc is la"
     results["criteria_joint_distance"] = criteria_distance(errors)  # normalised joint units
     results["tasks"] = {"isolated": report}
     (run_dir / "results.json").write_text(json.dumps(results, indent=2))

@@ -117,6 +117,7 @@ class Learner:
 
     name = "base"
     Options = SOMOptions
+    model_based = False  # True: plans with the plant's model (set_model), trains on no data
 
     def __init__(self, n_seeds: int, n_train: int, n_joints: int = 6, device="cpu", dtype=torch.float32,
                  **options):
@@ -125,8 +126,9 @@ class Learner:
         self.options = make_options(self.Options, options, self.name)
         for f in fields(self.options):  # read as self.K, self.min_moves, ...
             setattr(self, f.name, getattr(self.options, f.name))
-        self.lattice = Lattice(list(self.options.lattice), device=device, dtype=dtype)
-        self.schedules = Schedules({k: list(getattr(self.options, k)) for k in PAIRS}, n_train, self.options.schedule)
+        if isinstance(self.options, SOMOptions):  # a lattice learner (not the model-based reference)
+            self.lattice = Lattice(list(self.options.lattice), device=device, dtype=dtype)
+            self.schedules = Schedules({k: list(getattr(self.options, k)) for k in PAIRS}, n_train, self.options.schedule)
         self.n_seeds = n_seeds
         self.n_train = n_train
         self.n_joints = n_joints
