@@ -126,7 +126,7 @@ def test_train_bad_config_is_one_line(tmp_path, override, needle):
 def test_unknown_model_is_refused(tmp_path):
     proc = run("vmc_torch.train", ["model=nosuch", f"hydra.run.dir={tmp_path}"], tmp_path)
     _assert_one_line_error(proc, "nosuch")
-    assert proc.stderr.strip().splitlines() == ["error: model 'nosuch' not supported. Available: ksom, sc, sc_paper"]
+    assert proc.stderr.strip().splitlines() == ["error: model 'nosuch' not supported. Available: ibvs, ksom, sc, sc_paper"]
     proc = run("vmc_torch.evaluate", ["checkpoint=x.safetensors", "task=nosuch", f"hydra.run.dir={tmp_path}"], tmp_path)
     assert proc.returncode == 2 and proc.stderr.strip().startswith("error: task 'nosuch' not supported")
 

@@ -3,7 +3,8 @@ from __future__ import annotations
 
 import functools
 import sys
-from typing import Callable
+from pathlib import Path
+from typing import Callable, Dict
 
 import torch
 
@@ -133,3 +134,16 @@ def start_run(cfg, n_seeds: int = 1):
     # CPUs and below any precision this project needs: flush them to zero (x86 with SSE3)
     torch.set_flush_denormal(True)
     return device, dtype, Path(HydraConfig.get().runtime.output_dir)
+
+
+def print_table(report: Dict, run_dir: Path, task: str = "isolated", tensorboard: bool = True) -> None:
+    crits = list(report)
+    steps = len(report[crits[0]]["cartesian_mm_by_step"])
+    head = "criterion | " + " | ".join(["coarse"] + [f"fine {k}" for k in range(1, steps)])
+    print(f"\n{task}: mean Cartesian error (mm) per step, over targets and seeds:")
+    print(head)
+    for c in crits:
+        print(f"{c:9} | " + " | ".join(f"{v:8.2f}" for v in report[c]["cartesian_mm_by_step"]))
+    print(f"\nrun directory: {run_dir}")
+    if tensorboard:
+        print(f"TensorBoard:   tensorboard --logdir {run_dir / 'tb'}")

@@ -17,12 +17,11 @@ import torch
 from omegaconf import OmegaConf
 
 from . import pipeline
-from .cli import entry_point, start_run
+from .cli import entry_point, print_table, start_run
 from .config import validate_evaluate_app
 from .imperfect import make_true_plant
 from .learners import UnitPlant
 from .tasks import csv_points, ellipse_points, line_points
-from .train import print_table
 
 TRAJECTORIES = {"line": lambda cfg, plant: line_points(cfg.task.n_points or 600),
                 "ellipse": lambda cfg, plant: ellipse_points(cfg.task.n_points or 628),

@@ -9,29 +9,15 @@ from __future__ import annotations
 
 import json
 import time
-from pathlib import Path
 from typing import Dict
 
 import torch
 from omegaconf import OmegaConf
 
 from . import checkpoint, pipeline
-from .cli import entry_point, start_run
+from .cli import entry_point, print_table, start_run
 from .config import validate_train_app
 from .metrics import criteria_distance
-
-
-def print_table(report: Dict, run_dir: Path, task: str = "isolated", tensorboard: bool = True) -> None:
-    crits = list(report)
-    steps = len(report[crits[0]]["cartesian_mm_by_step"])
-    head = "criterion | " + " | ".join(["coarse"] + [f"fine {k}" for k in range(1, steps)])
-    print(f"\n{task}: mean Cartesian error (mm) per step, over targets and seeds:")
-    print(head)
-    for c in crits:
-        print(f"{c:9} | " + " | ".join(f"{v:8.2f}" for v in report[c]["cartesian_mm_by_step"]))
-    print(f"\nrun directory: {run_dir}")
-    if tensorboard:
-        print(f"TensorBoard:   tensorboard --logdir {run_dir / 'tb'}")
 
 
 def hparams(model: Dict, n_train: int) -> Dict:
