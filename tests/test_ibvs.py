@@ -107,3 +107,7 @@ def test_ibvs_checkpoint_deployed_on_the_imperfect_plant(tmp_path):
                                        f"hydra.run.dir={out}"], tmp_path)
     assert proc.returncode == 2 and proc.stderr.strip().splitlines() == [
         "error: deploy 'nowhere' not supported. Available: none, imperfect"]
+    proc = _cli("vmc_torch.evaluate", [f"checkpoint={run_dir / 'checkpoint.safetensors'}", "deploy=imperfect",
+                                       "imperfect.link_mm=-1", f"hydra.run.dir={out}"], tmp_path)
+    assert proc.returncode == 2 and proc.stderr.strip().splitlines() == [
+        "error: imperfect.link_mm must be a finite value >= 0, got -1.0"]

@@ -229,6 +229,12 @@ def validate_evaluate_app(cfg) -> None:
         raise ConfigError(f"sigma must be > 0, got {cfg.sigma}")
     if cfg.deploy not in DEPLOY:
         raise ConfigError(f"deploy {cfg.deploy!r} not supported. Available: {', '.join(DEPLOY)}")
+    import math
+
+    for k in ("link_mm", "joint_offset_deg", "camera_shift_mm", "camera_rot_deg", "noise_px"):
+        v = getattr(cfg.imperfect, k)
+        if not (math.isfinite(v) and v >= 0):
+            raise ConfigError(f"imperfect.{k} must be a finite value >= 0, got {v}")
 
 
 register()
