@@ -80,8 +80,9 @@ class NpPlant:
         return v.numpy().copy()
 
 
-def ksom_reference(w, theta, A, u_train, sides, sched, t_max, plant: NpPlant):
-    """§3, Eqs. (6)-(16), one sample and one neuron at a time; all updates from the old parameters."""
+def ksom_reference(w, theta, A, u_train, sides, sched, t_max, plant: NpPlant, theta_limit=True):
+    """§3, Eqs. (6)-(16), one sample and one neuron at a time; all updates from the old parameters.
+    theta_limit: Eq. (14) followed by a hard limiter, theta_gamma clipped to [-1, 1]."""
     w, theta, A = w.copy(), theta.copy(), A.copy()
     coords = _coords(sides)
     L = w.shape[0]
@@ -116,6 +117,8 @@ def ksom_reference(w, theta, A, u_train, sides, sched, t_max, plant: NpPlant):
             d_A = h[g] / (s * dv2) * np.outer(dth - inner12, dv) if dv2 > 1e-12 else np.zeros((6, 4))  # (12)
             new_w[g] = w[g] + eta_w * h[g] * (u - w[g])  # Eq. (13)
             new_theta[g] = theta[g] + eta_t * d_theta  # Eq. (14)
+            if theta_limit:
+                new_theta[g] = np.clip(new_theta[g], -1.0, 1.0)
             new_A[g] = A[g] + eta_a * d_A  # Eq. (15)
         w, theta, A = new_w, new_theta, new_A
     return w, theta, A
@@ -180,18 +183,21 @@ def _maxdiff(a, b):
 
 
 # ------------------------------------------------------------------------------------ 1. KSOM
-@pytest.mark.parametrize("limiter", [True, False])
-def test_ksom_matches_per_neuron_reference(plant, data40, limiter):
+@pytest.mark.parametrize("limiter,theta_init,theta_limit", [(True, "centre", True), (False, "centre", True),
+                                                           (True, "uniform", False), (False, "uniform", False)])
+def test_ksom_matches_per_neuron_reference(plant, data40, limiter, theta_init, theta_limit):
     u, th = data40
     N = u.shape[1]
     sides = (2, 2, 2)
-    learner = KSOM(1, N, lattice=list(sides), **SCHED, a_init_scale=0.5, dtype=F64)
+    learner = KSOM(1, N, lattice=list(sides), **SCHED, a_init_scale=0.5, dtype=F64, theta_init=theta_init,
+                   theta_limit=theta_limit)
     learner.init_state([torch.Generator().manual_seed(7)])
     init = {k: _np(v[0]).copy() for k, v in learner.state.items()}
     up = UnitPlant(plant, limiter=limiter)
     learner.fit(u, th, up)
     ref_plant = NpPlant(up)
-    w, theta, A = ksom_reference(init["w"], init["theta"], init["A"], _np(u[0]), sides, SCHED, N, ref_plant)
+    w, theta, A = ksom_reference(init["w"], init["theta"], init["A"], _np(u[0]), sides, SCHED, N, ref_plant,
+                                 theta_limit=theta_limit)
     assert _maxdiff(_np(learner.state["w"][0]), w) <= TOL
     assert _maxdiff(_np(learner.state["theta"][0]), theta) <= TOL
     assert _maxdiff(_np(learner.state["A"][0]), A) <= TOL
@@ -217,10 +223,41 @@ def test_ksom_window_matches_full_neighbourhood(plant, data40):
         sizes.append(64 if learner.window is None else learner.window.shape[0])
     assert sizes[0] == 64 and sizes[-1] == 1 and any(1 < n < 64 for n in sizes), sizes
     for s in range(2):
-        w, theta, A = ksom_reference(init["w"][s], init["theta"][s], init["A"][s], _np(u[0]), sides, sched, N, NpPlant(up))
+        w, theta, A = ksom_reference(init["w"][s], init["theta"][s], init["A"][s], _np(u[0]), sides, sched, N, NpPlant(up),
+                                     theta_limit=learner.theta_limit)
         assert _maxdiff(_np(learner.state["w"][s]), w) <= TOL
         assert _maxdiff(_np(learner.state["theta"][s]), theta) <= TOL
         assert _maxdiff(_np(learner.state["A"][s]), A) <= TOL
+
+
+def test_ksom_theta_starts_at_range_centre():
+    """Default initial conditions: every theta_gamma at the centre of the joint ranges (0), while w
+    and A are the same U(-1, 1) / U(-a, a) draws as with theta_init="uniform"."""
+    a = KSOM(2, 10, lattice=[3, 3, 3], **SCHED, dtype=F64)
+    b = KSOM(2, 10, lattice=[3, 3, 3], **SCHED, theta_init="uniform", dtype=F64)
+    for lr in (a, b):
+        lr.init_state([torch.Generator().manual_seed(3), torch.Generator().manual_seed(4)])
+    assert a.theta_init == "centre" and a.theta_limit and a.limiter
+    assert torch.equal(a.state["theta"], torch.zeros(2, 27, 6, dtype=F64))
+    assert torch.equal(a.state["w"], b.state["w"]) and torch.equal(a.state["A"], b.state["A"])
+    assert float(b.state["theta"].abs().max()) <= 1 and float(b.state["theta"].std()) > 0.4  # U(-1, 1): std 0.577
+    assert float(a.state["A"].abs().max()) <= 0.1 and float(a.state["w"].abs().max()) <= 1
+    with pytest.raises(ConfigError, match="model.theta_init 'middle' not supported. Available: centre, uniform"):
+        KSOM(1, 10, theta_init="middle")
+
+
+def test_ksom_theta_limit_keeps_theta_inside(plant, data40):
+    """Without the limiter on Eq. (14) this run's theta_gamma leave the joint limits; with it they
+    stay inside, some of them on a limit (the clip acted)."""
+    u, th = data40
+    out = {}
+    for theta_limit in (True, False):
+        lr = KSOM(1, u.shape[1], lattice=[2, 2, 2], **SCHED, a_init_scale=2.0, theta_limit=theta_limit, dtype=F64)
+        lr.init_state([torch.Generator().manual_seed(7)])
+        lr.fit(u, th, UnitPlant(plant, limiter=False))
+        out[theta_limit] = lr.state["theta"]
+    assert float(out[False].abs().max()) > 3.0  # 3.40 here
+    assert float(out[True].abs().max()) <= 1.0 and bool((out[True].abs() >= 1 - 1e-9).any())
 
 
 def test_lattice_window_counts():

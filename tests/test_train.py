@@ -30,7 +30,7 @@ def test_compose_defaults_match_the_paper_protocol():
         assert cfg.data.n_train == 50_000 and cfg.eval.n_test == 20_000  # §5.2, §5.3.1
         assert cfg.model.K == 1.0 and cfg.n_seeds == 1 and cfg.seed == 0
         ksom = compose(config_name="train", overrides=["model=ksom", "n_seeds=20"])
-        assert ksom.model.name == "ksom" and ksom.n_seeds == 20 and ksom.model.limiter is False
+        assert ksom.model.name == "ksom" and ksom.n_seeds == 20 and ksom.model.limiter is True
 
 
 @pytest.fixture(scope="module")

@@ -12,6 +12,7 @@ from typing import Dict, List, Optional
 import torch
 
 from ..criteria import Criterion
+from ..errors import ConfigError
 from .base import Learner, SOMOptions, UnitPlant, per_seed, secant_gain, uniform
 
 
@@ -21,16 +22,28 @@ from .base import Learner, SOMOptions, UnitPlant, per_seed, secant_gain, uniform
 # (Eqs. 7, 11-15); far neighbours would otherwise carry denormal h (exp(-d^2 / 2 sigma^2) < 1e-38)
 H_MIN = 1e-16
 WINDOW_CHUNK = 1000  # steps between window choices (a host-side check)
+THETA_INITS = ("centre", "uniform")
 
 
 @dataclass
 class KSOMOptions(SOMOptions):
-    """Table III's (eta_w, eta_t, eta_a, sigma) = (0.1, 0.2, 0.9, 0.1), read as final values;
-    no hard limiter (the paper's baseline has none)."""
+    """Table III's (eta_w, eta_t, eta_a, sigma) = (0.1, 0.2, 0.9, 0.1), read as final values of
+    Eq. (16), except sigma (README: the ksom ablation, scripts/ablation_ksom.sh)."""
 
     eta_t: List[float] = field(default_factory=lambda: [1.0, 0.2])
-    sigma: List[float] = field(default_factory=lambda: [3.0, 0.1])
-    limiter: bool = False
+    # Eq. (16): a final 0.1 leaves every neuron alone (a neighbour's h is e^-50) and the neurons
+    # trapped at a joint corner never recover; 1.0 keeps them coupled (4 seeds: 444 -> 89 mm)
+    sigma: List[float] = field(default_factory=lambda: [3.0, 1.0])
+    # §3's hard limiter on every command: without it theta_gamma drifts along the arm's self-motion
+    # (Eq. 12 never corrects A's null-space part) to |theta| >> 1 (723 mm)
+    limiter: bool = True
+    theta_init: str = "centre"  # Eqs. (5), (7): initial theta_gamma at the range centre | uniform U(-1, 1)
+    theta_limit: bool = True  # Eq. (14): theta_gamma clamped to the joint limits after each update
+
+    def check(self) -> None:
+        super().check()
+        if self.theta_init not in THETA_INITS:
+            raise ConfigError(f"model.theta_init {self.theta_init!r} not supported. Available: {', '.join(THETA_INITS)}")
 
 
 class KSOM(Learner):
@@ -48,14 +61,20 @@ class KSOM(Learner):
         return {"w": (S, L, 4), "theta": (S, L, n), "A": (S, L, n, 4)}
 
     def init_state(self, generators: List[torch.Generator]) -> None:
-        """Random initial conditions, one generator per seed: w, theta ~ U(-1, 1), A ~ U(-a, a)
-        (the paper only says "random initialisation", §5.3.1)."""
+        """Random initial conditions, one generator per seed: w ~ U(-1, 1), A ~ U(-a, a), theta at
+        the centre of the joint ranges (theta_init="uniform": U(-1, 1)); the paper only says
+        "random initialisation" (§5.3.1). The draws are the same either way (theta is drawn, then
+        zeroed), so w and A do not depend on theta_init."""
         L, n, a, dev, dt = self.lattice.size, self.n_joints, self.a_init_scale, self.device, self.dtype
         self.state = {
             "w": per_seed(lambda g: uniform((L, 4), g, -1, 1, dev, dt), generators),
             "theta": per_seed(lambda g: uniform((L, n), g, -1, 1, dev, dt), generators),
             "A": per_seed(lambda g: uniform((L, n, 4), g, -a, a, dev, dt), generators),
         }
+        if self.theta_init == "centre":
+            # Eqs. (5), (7): every theta_gamma starts at the centre of the joint ranges (0 in
+            # normalised units), as Fig. 5's collected clusters suggest
+            self.state["theta"].zero_()
 
     def blend(self, h: torch.Tensor, w=None, theta=None, A=None):
         """Neighbourhood averages for h [S, T, L]: (sum h (theta - A w) / s [S, T, 6], sum h A / s [S, T, 6, 4]).
@@ -133,6 +152,11 @@ class KSOM(Learner):
         self._add("w", index, lr["eta_w"] * h.unsqueeze(-1), u_t.unsqueeze(1) - w)
         self._add("theta", index, lr["eta_t"] * hs, e_theta.unsqueeze(1))
         self._add("A", index, (lr["eta_a"] * hs * gain.view(-1, 1, 1)).unsqueeze(-1), outer)
+        if self.theta_limit:
+            # Eq. (14) with a hard limiter: theta_gamma stays inside the joint limits (§3: the SOM
+            # leaves them "unless explicitly constrained using a hard-limiter"); a theta_gamma
+            # outside answers every target of its cell from a clamped corner
+            self.state["theta"].clamp_(-1.0, 1.0)
         return {"v1": v1, "x1": x1, "robot_moves": torch.full_like(gain, 2.0)}  # robot moves: coarse + fine
 
     @torch.no_grad()
@@ -147,7 +171,7 @@ class KSOM(Learner):
     def query(self, u: torch.Tensor, criterion: Criterion = "la", theta_current: Optional[torch.Tensor] = None):
         """Eqs. (6)-(7): one answer per target (the criterion does not apply: no redundancy kept)."""
         mu = self.winner(u)  # [S, T]
-        sigma = self.schedules.pairs["sigma"][1]  # final spread
+        sigma = self.schedules.pairs["sigma"][1]  # Eq. (7) with the final spread of Eq. (16)
         h = self.lattice.neighbourhood(mu, sigma)  # [S, T, L]
         b, A_bar = self.blend(h)
         theta0 = b + (A_bar @ u.unsqueeze(-1)).squeeze(-1)
