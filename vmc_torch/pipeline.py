@@ -56,30 +56,35 @@ def make_training_data(plant: Plant, seeds: Sequence[int], n_train: int):
 @dataclass
 class Trained:
     """What `train` returns: the learner (seed axis = the seeds in order), the plant it was
-    trained on, and the seconds spent making data and training (a sharded run: the whole pool,
-    start and join included, less the slowest shard's data)."""
+    trained on, and the seconds spent making data, training and compiling the training step
+    (compile=True; apart from train_seconds).  A sharded run: the whole pool, start and join
+    included, less the slowest shard's data and compile seconds."""
 
     learner: Learner
     plant: Plant
     data_seconds: float
     train_seconds: float
+    compile_seconds: float = 0.0
 
 
 def train(plant: Plant, model: Mapping, seeds: Sequence[int], n_train: int, *, noise_seed: Optional[int] = None,
-          workers: int = 0, log_dir: Optional[Path] = None, log_every: int = 500, progress: bool = False) -> Trained:
+          workers: int = 0, log_dir: Optional[Path] = None, log_every: int = 500, progress: bool = False,
+          compile: bool = False) -> Trained:
     """Train one network per seed on its own data stream of n_train samples.
 
     model: {name, **options} (see each learner's Options); noise_seed: the sensor-noise stream's
     seed (default seeds[0]); workers: processes on a CPU (0 = auto: one per core for more than 2
-    seeds, see shard_seeds); log_dir: TensorBoard events into log_dir/tb/seed_<k> (None: none)."""
+    seeds, see shard_seeds); log_dir: TensorBoard events into log_dir/tb/seed_<k> (None: none);
+    compile: the training step compiled by torch.compile (vmc_torch.learners.compiled; falls back
+    to the eager step, with a one-line message, where the platform has no compiler)."""
     seeds = list(seeds)
     noise_seed = seeds[0] if noise_seed is None else noise_seed
     shards = shard_seeds(seeds, workers, plant.device)
     if len(shards) == 1:
-        return _train_batch(plant, model, seeds, n_train, noise_seed, log_dir, log_every, progress)
+        return _train_batch(plant, model, seeds, n_train, noise_seed, log_dir, log_every, progress, compile)
     t0 = time.perf_counter()
     _FORKED.update(plant=plant, model=dict(model), n_train=n_train, noise_seed=noise_seed, log_dir=log_dir,
-                   log_every=log_every)
+                   log_every=log_every, compile=compile)
     try:  # fork: the workers share the plant as it is (nothing is re-imported or pickled)
         with multiprocessing.get_context("fork").Pool(len(shards)) as pool:
             parts = pool.starmap(_train_shard, [(sh, progress and i == 0) for i, sh in enumerate(shards)])
@@ -88,7 +93,9 @@ def train(plant: Plant, model: Mapping, seeds: Sequence[int], n_train: int, *, n
     learner = join_seeds(plant, model, n_train, shards, [p[0] for p in parts])
     learner.robot_moves_per_sample = torch.cat([p[1] for p in parts]).to(plant.device)
     data_seconds = max(p[2] for p in parts)
-    return Trained(learner, plant, data_seconds, time.perf_counter() - t0 - data_seconds)
+    compile_seconds = max(p[3] for p in parts)
+    return Trained(learner, plant, data_seconds, time.perf_counter() - t0 - data_seconds - compile_seconds,
+                   compile_seconds)
 
 
 def shard_seeds(seeds: Sequence[int], workers: int, device) -> List[List[int]]:
@@ -127,17 +134,17 @@ _FORKED: Dict = {}  # what the forked shard workers read (set just before the po
 
 def _train_shard(seeds, progress):
     """A worker process: one shard of the seeds, one torch thread -> (state on the CPU, robot
-    moves per sample, data seconds)."""
+    moves per sample, data seconds, compile seconds)."""
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)
     a = _FORKED
     out = _train_batch(a["plant"], a["model"], seeds, a["n_train"], a["noise_seed"], a["log_dir"], a["log_every"],
-                       progress)
+                       progress, a["compile"])
     return ({k: v.cpu() for k, v in out.learner.state_dict().items()}, out.learner.robot_moves_per_sample.cpu(),
-            out.data_seconds)
+            out.data_seconds, out.compile_seconds)
 
 
-def _train_batch(plant, model, seeds, n_train, noise_seed, log_dir, log_every, progress) -> Trained:
+def _train_batch(plant, model, seeds, n_train, noise_seed, log_dir, log_every, progress, compile=False) -> Trained:
     """Data, then every seed of `seeds` trained in one pass (per-seed TensorBoard scalars)."""
     from .tb import RunLogger
 
@@ -161,15 +168,16 @@ def _train_batch(plant, model, seeds, n_train, noise_seed, log_dir, log_every, p
     streams = {k: torch.stack([p[k] for p in per_seed]) for k in (per_seed[0] if per_seed else {})}
     on_log = (lambda t, means: logger.train_scalars(t, means, learner)) if logger is not None else None
     learner.fit(norm.u_to_unit(u), norm.theta_to_unit(theta), uplant, x_train=x, streams=streams,
-                on_log=on_log, log_every=log_every, progress=bar)
+                on_log=on_log, log_every=log_every, progress=bar, compile=compile)
     if device.type == "cuda":
         torch.cuda.synchronize()
-    train_seconds = time.perf_counter() - t0
+    compile_seconds = learner.compile_seconds
+    train_seconds = time.perf_counter() - t0 - compile_seconds
     if bar is not None:
         bar.close()
     if logger is not None:
         logger.close()
-    return Trained(learner, plant, data_seconds, train_seconds)
+    return Trained(learner, plant, data_seconds, train_seconds, compile_seconds)
 
 
 # ------------------------------------------------------------------------------------ checkpoints

@@ -193,11 +193,16 @@ class Learner:
     def fit(self, u_train: torch.Tensor, theta_train: torch.Tensor, plant: UnitPlant,
             x_train: Optional[torch.Tensor] = None,
             on_log: Optional[Callable[[int, Dict[str, torch.Tensor]], None]] = None, log_every: int = 1000,
-            progress=None, t_offset: int = 0, streams: Optional[Dict[str, torch.Tensor]] = None) -> None:
+            progress=None, t_offset: int = 0, streams: Optional[Dict[str, torch.Tensor]] = None,
+            compile: bool = False) -> None:
         """Train on the data streams u_train [S, N, 4], theta_train [S, N, 6] (unit), one sample per
         seed per step.  on_log(t, means) gets per-seed running means [S] every log_every steps:
         err_px (the step's fine move vs its target) and, given x_train [S, N, 3] m, err_mm.
-        streams: the learner's random streams [S, N, ...] (see draw_streams)."""
+        streams: the learner's random streams [S, N, ...] (see draw_streams).  compile: run the
+        step compiled by torch.compile(fullgraph=True, dynamic=False), one graph per shape_key
+        (see vmc_torch.learners.compiled); the seconds spent compiling are `self.compile_seconds`."""
+        from .compiled import StepRunner
+
         streams = streams or {}
         check_last_dim(u_train, 4, "u_train")
         check_last_dim(theta_train, self.n_joints, "theta_train")
@@ -207,13 +212,14 @@ class Learner:
         u_half = plant.norm.u_half.to(u_train)
         running: Dict[str, torch.Tensor] = {}
         robot_moves = torch.zeros(S, device=self.device, dtype=self.dtype)
+        step = StepRunner(self.step, self.shape_key, compile and self.compilable(plant), self.device)
+        ts = torch.arange(t_offset, t_offset + N, device=self.device, dtype=torch.float64).to(self.dtype)  # [N]
         t, next_check = 0, 0
         while t < N:
             if t == next_check:
                 next_check = t + max(1, self.prepare_chunk(t + t_offset, N - t))
             u_t = u_train[:, t]
-            stats = self.step(torch.tensor(float(t + t_offset), device=self.device, dtype=self.dtype),
-                             u_t, theta_train[:, t], plant, **{k: v[:, t] for k, v in streams.items()})
+            stats = step(ts[t], u_t, theta_train[:, t], plant, **{k: v[:, t] for k, v in streams.items()})
             if "robot_moves" in stats:
                 robot_moves = robot_moves + stats["robot_moves"]
             if on_log is not None:
@@ -232,6 +238,25 @@ class Learner:
                 on_log(t + t_offset, {k: v / n for k, v in running.items()})
                 running = {}
         self.robot_moves_per_sample = robot_moves / max(N, 1)  # [S] robot moves per training sample
+        self.compile_seconds = step.compile_seconds
+        self.compiled = step.compiled
+
+    def shape_key(self):
+        """What a compiled step's graph depends on, besides its inputs: the state's shapes (and a
+        learner's windows).  A new key is a (timed) recompile."""
+        return tuple((k, tuple(v.shape)) for k, v in self.state.items())
+
+    def compilable(self, plant: UnitPlant) -> bool:
+        """Whether the step can run compiled with this plant: sensor noise draws from a
+        torch.Generator, which torch.compile cannot trace, so a noisy plant trains eagerly."""
+        noise = getattr(plant.plant, "noise", None)
+        if noise is not None and getattr(noise, "std_px", 0) > 0:
+            import sys
+
+            print("compile=true: the plant has sensor noise (a torch.Generator draw torch.compile cannot "
+                  "trace); training runs the eager step", file=sys.stderr)
+            return False
+        return True
 
     @torch.no_grad()
     def train_step(self, t, u_t, theta_t, plant: UnitPlant, **streams) -> Dict[str, torch.Tensor]:

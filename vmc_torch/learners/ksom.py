@@ -86,6 +86,9 @@ class KSOM(Learner):
         self.window = offsets if 2 * offsets.shape[0] < self.lattice.size else None
         return n
 
+    def shape_key(self):
+        return (super().shape_key(), None if self.window is None else tuple(self.window.shape))
+
     def _gather(self, key: str, index: Optional[torch.Tensor]) -> torch.Tensor:
         return self.state[key] if index is None else self.state[key][self.seeds.unsqueeze(-1), index]
 

@@ -208,7 +208,9 @@ class RedundantSOM(SubclusterSOM):
             Q_new = Q_new + dtheta.unsqueeze(-1) * dv.unsqueeze(-2)
         bank["R"] = torch.where(m, R_new, R)
         bank["Q"] = torch.where(m, Q_new, Q)
-        A_new = torch.linalg.solve(bank["R"], bank["Q"].transpose(-1, -2)).transpose(-1, -2)  # Q R^-1, R symmetric
+        # Q R^-1 (R symmetric); solve_ex: R is invertible by construction (ridge), and the error
+        # check of solve is a host sync (an effectful op torch.compile cannot cache)
+        A_new = torch.linalg.solve_ex(bank["R"], bank["Q"].transpose(-1, -2))[0].transpose(-1, -2)
         bank["A"] = torch.where(live[..., None, None], A_new, bank["A"])
         bank["pairs"] = bank["pairs"] + live * len(pairs)
 

@@ -60,6 +60,7 @@ class SubclusterSOM(Learner):
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
         self.capacity = int(self.options.capacity)  # grows with the banks
+        self.slots = self.capacity  # the slot window a training step reads and writes (prepare_chunk)
         self._cond: Optional[torch.Tensor] = None  # cache of cond(A) [S, L, C] for criterion mc
 
     def state_shapes(self):
@@ -69,7 +70,7 @@ class SubclusterSOM(Learner):
 
     def load_state_dict(self, state) -> None:
         super().load_state_dict(state)
-        self.capacity = self.state["theta"].shape[2]
+        self.capacity = self.slots = self.state["theta"].shape[2]
         self._cond = None
 
     def init_state(self, generators: List[torch.Generator]) -> None:
@@ -86,14 +87,24 @@ class SubclusterSOM(Learner):
         self._cond = None
 
     # ------------------------------------------------------------------ capacity
+    SLOT_STEP = 16  # the slot window is a multiple of this (fewer distinct shapes: fewer recompiles)
+
     def prepare_chunk(self, t: int, remaining: int) -> int:
         """A step adds at most one sub-cluster per seed, so `C - max(count)` steps are safe; grow
-        the banks (x1.5) when fewer than min_headroom are left.  One host sync per check."""
+        the banks (x1.5) when fewer than min_headroom are left.  The steps of the chunk read and
+        write only the first `slots` slots of the winner's bank: max(count) + MIN_HEADROOM rounded
+        up to SLOT_STEP (at most C); every slot past it is empty for every neuron until the chunk
+        ends, and a step leaves an empty slot as it is, so the result is the full-capacity step's.
+        One host sync per check."""
         most = int(self.state["count"].max())
         if self.capacity - most < self.MIN_HEADROOM:
             self.grow(max(self.capacity * 3 // 2, most + 2 * self.MIN_HEADROOM))
-            most = int(self.state["count"].max())
-        return min(remaining, self.capacity - most)
+        step = self.SLOT_STEP
+        self.slots = min(self.capacity, -(-(most + self.MIN_HEADROOM) // step) * step)
+        return min(remaining, self.slots - most)
+
+    def shape_key(self):
+        return (super().shape_key(), self.slots)
 
     def grow(self, capacity: int) -> None:
         """Pad the banks to `capacity` slots (live sub-clusters are kept as they are)."""
@@ -114,12 +125,13 @@ class SubclusterSOM(Learner):
     def step(self, t, u_t, theta_t, plant: UnitPlant, **streams) -> Dict[str, torch.Tensor]:
         """One sample (u_t [S, 4], theta_t [S, 6], unit) per seed."""
         lr = self.schedules.values(t)
-        slot = torch.arange(self.capacity, device=self.device)  # [C]
+        W = self.slots  # the slot window of this chunk (prepare_chunk): C below reads W
+        slot = torch.arange(W, device=self.device)  # [C]
         # step 3: clustering in the input space, Eqs. (6) and (13)
         mu = self.winner(u_t.unsqueeze(1))[:, 0]  # [S]
         self.update_weights(u_t, self.lattice.neighbourhood(mu, lr["sigma"]), lr["eta_w"])
         # step 4: clustering in the output space
-        bank = {k: self.gather_neuron(k, mu) for k in self.BANK}  # theta [S, C, 6], A [S, C, 6, 4], ...
+        bank = {k: self.state[k][self.seeds, mu, :W] for k in self.BANK}  # theta [S, C, 6], A [S, C, 6, 4], ...
         N = self.gather_neuron("count", mu)  # [S]
         live = slot < N.unsqueeze(-1)  # [S, C]
         th = bank["theta"]
@@ -147,7 +159,7 @@ class SubclusterSOM(Learner):
         self.learn_jacobians(bank, live, theta0, v0, theta1, v1, lr)
         # write the winner's bank back (one neuron per seed)
         for k in self.BANK:
-            self.state[k][self.seeds, mu] = bank[k]
+            self.state[k][self.seeds, mu, :W] = bank[k]
         self.state["count"][self.seeds, mu] = N
         self._cond = None
         # the sub-cluster this sample fell into: beta, or the new one

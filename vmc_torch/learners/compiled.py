@@ -1,0 +1,118 @@
+"""The training step compiled with torch.compile (inductor), one graph per set of shapes.
+
+A learner's `step` is one tensor program with no host sync and shapes fixed between the host-side
+checks of `prepare_chunk` (bank capacity, the slot window, the ksom neighbourhood window), so it
+compiles with fullgraph=True, dynamic=False; a new shape recompiles once (guards on the shapes).
+Inductor's FX graph cache (on by default; TORCHINDUCTOR_CACHE_DIR moves it) keeps the compiled
+graphs across runs, so a second run with the same shapes pays only tracing and loading.
+
+`StepRunner` calls the compiled step and books the seconds of the calls that compiled (the
+first call after a shape change that was not seen before) as compile seconds, apart from the
+training time.  Where the platform has no compiler (no C++ compiler for the CPU, no triton for
+CUDA) it says so in one line and runs the eager step.
+"""
+from __future__ import annotations
+
+import sys
+import time
+from typing import Callable, Dict, Hashable, Optional
+
+import torch
+
+# Inductor inlines a pointwise value into every consumer until it has been read by more than
+# 30 ops; the plant's forward kinematics chain (every joint reads all of the last joint's output)
+# then grows kernels whose code is exponential in the joints: compiling sc took ~130 s on this
+# 2-core CPU and its codegen dominated.  Materialising after 4 ops compiles it in ~60 s, with
+# the same per-step time (measured, scripts/bench_train.py).
+INDUCTOR_OPTIONS = {"realize_opcount_threshold": 4}
+RECOMPILE_LIMIT = 64  # shapes one step may be compiled for in a process (dynamo's default is 8)
+
+
+def compile_support(device) -> Optional[str]:
+    """None where inductor can compile for `device`, else why it cannot (one line)."""
+    dev = torch.device(device)
+    try:
+        import torch._inductor  # noqa: F401
+    except Exception as err:  # pragma: no cover - a torch build without inductor
+        return f"torch inductor is not available ({err})"
+    if dev.type == "cpu":
+        try:
+            from torch._inductor.cpp_builder import get_cpp_compiler
+
+            get_cpp_compiler()
+        except Exception as err:
+            return f"no C++ compiler for inductor's CPU backend ({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''})"
+        return None
+    if dev.type == "cuda":
+        from torch.utils._triton import has_triton
+
+        return None if has_triton() else "triton is not installed (inductor's GPU backend)"
+    return f"torch.compile is not set up for device type {dev.type!r} here"
+
+
+def _configure() -> None:
+    import torch._dynamo.config as dconf
+
+    for name in ("recompile_limit", "cache_size_limit"):
+        if hasattr(dconf, name) and getattr(dconf, name) < RECOMPILE_LIMIT:
+            setattr(dconf, name, RECOMPILE_LIMIT)
+
+
+class StepRunner:
+    """step(t, u_t, theta_t, plant, **streams), compiled or eager.
+
+    key(): the learner's shape key (what the compiled graph depends on besides the inputs'
+    shapes); a call under a key not seen before is timed into `compile_seconds`."""
+
+    def __init__(self, step: Callable, key: Callable[[], Hashable], compile: bool, device, log=None):
+        self.eager = step
+        self.key = key
+        self.compile_seconds = 0.0
+        self.compiles = 0
+        self._seen = set()
+        self.fn = step
+        self.compiled = False
+        if compile:
+            why = compile_support(device)
+            if why is not None:
+                (log or _warn)(f"compile=true: {why}; training runs the eager step")
+            else:
+                _configure()
+                self.fn = torch.compile(step, fullgraph=True, dynamic=False, options=dict(INDUCTOR_OPTIONS))
+                self.compiled = True
+        self._log = log or _warn
+
+    def __call__(self, *args, **kwargs) -> Dict[str, torch.Tensor]:
+        if not self.compiled:
+            return self.eager(*args, **kwargs)
+        key = self.key()
+        if key in self._seen:
+            return self.fn(*args, **kwargs)
+        t0 = time.perf_counter()
+        try:
+            out = self.fn(*args, **kwargs)
+        except Exception as err:  # the backend failed to build: no state was touched yet
+            if not _compile_failure(err):
+                raise
+            self._log(f"compile=true: torch.compile failed ({type(err).__name__}: "
+                      f"{str(err).strip().splitlines()[0] if str(err).strip() else ''}); training runs the eager step")
+            self.compiled = False
+            self.fn = self.eager
+            return self.eager(*args, **kwargs)
+        self.compile_seconds += time.perf_counter() - t0
+        self.compiles += 1
+        self._seen.add(key)
+        return out
+
+
+def _compile_failure(err: Exception) -> bool:
+    """A failure of the compiler itself (not an error of the step's own checks)."""
+    try:
+        from torch._dynamo.exc import BackendCompilerFailed, InternalTorchDynamoError
+    except Exception:  # pragma: no cover
+        return False
+    return isinstance(err, (BackendCompilerFailed, InternalTorchDynamoError))
+
+
+def _warn(msg: str) -> None:
+    print(msg, file=sys.stderr)
