@@ -11,6 +11,7 @@ n_seeds: 1
 seed: 0
 device: cpu
 dtype: float32
+compile: false  # torch.compile the training step (compile_seconds apart in results.json)
 
 hydra:
   run:

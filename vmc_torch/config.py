@@ -110,6 +110,7 @@ class TrainApp:
     device: str = "cpu"
     dtype: str = "float32"
     threads: int = 0  # torch CPU threads; 0 = auto: 1 for up to 2 seeds (small tensors), all cores for more
+    compile: bool = False  # the training step through torch.compile (see vmc_torch.learners.compiled; off: it loses on this CPU, README speed)
     workers: int = 0  # CPU: processes that each train a shard of the seeds in one pass; 0 = auto (one per core for > 2 seeds)
 
 

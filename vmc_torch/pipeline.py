@@ -69,19 +69,21 @@ class Trained:
 
 def train(plant: Plant, model: Mapping, seeds: Sequence[int], n_train: int, *, noise_seed: Optional[int] = None,
           workers: int = 0, log_dir: Optional[Path] = None, log_every: int = 500, progress: bool = False,
-          compile: bool = False) -> Trained:
+          compile: bool = False, sync_check: bool = False) -> Trained:
     """Train one network per seed on its own data stream of n_train samples.
 
     model: {name, **options} (see each learner's Options); noise_seed: the sensor-noise stream's
     seed (default seeds[0]); workers: processes on a CPU (0 = auto: one per core for more than 2
     seeds, see shard_seeds); log_dir: TensorBoard events into log_dir/tb/seed_<k> (None: none);
     compile: the training step compiled by torch.compile (vmc_torch.learners.compiled; falls back
-    to the eager step, with a one-line message, where the platform has no compiler)."""
+    to the eager step, with a one-line message, where the platform has no compiler); sync_check:
+    on CUDA every training step runs under torch.cuda.set_sync_debug_mode("error")."""
     seeds = list(seeds)
     noise_seed = seeds[0] if noise_seed is None else noise_seed
     shards = shard_seeds(seeds, workers, plant.device)
     if len(shards) == 1:
-        return _train_batch(plant, model, seeds, n_train, noise_seed, log_dir, log_every, progress, compile)
+        return _train_batch(plant, model, seeds, n_train, noise_seed, log_dir, log_every, progress, compile,
+                            sync_check)
     t0 = time.perf_counter()
     _FORKED.update(plant=plant, model=dict(model), n_train=n_train, noise_seed=noise_seed, log_dir=log_dir,
                    log_every=log_every, compile=compile)
@@ -144,7 +146,8 @@ def _train_shard(seeds, progress):
             out.data_seconds, out.compile_seconds)
 
 
-def _train_batch(plant, model, seeds, n_train, noise_seed, log_dir, log_every, progress, compile=False) -> Trained:
+def _train_batch(plant, model, seeds, n_train, noise_seed, log_dir, log_every, progress, compile=False,
+                 sync_check=False) -> Trained:
     """Data, then every seed of `seeds` trained in one pass (per-seed TensorBoard scalars)."""
     from .tb import RunLogger
 
@@ -168,7 +171,8 @@ def _train_batch(plant, model, seeds, n_train, noise_seed, log_dir, log_every, p
     streams = {k: torch.stack([p[k] for p in per_seed]) for k in (per_seed[0] if per_seed else {})}
     on_log = (lambda t, means: logger.train_scalars(t, means, learner)) if logger is not None else None
     learner.fit(norm.u_to_unit(u), norm.theta_to_unit(theta), uplant, x_train=x, streams=streams,
-                on_log=on_log, log_every=log_every, progress=bar, compile=compile)
+                on_log=on_log, log_every=log_every, progress=bar, compile=compile,
+                sync_check=sync_check)
     if device.type == "cuda":
         torch.cuda.synchronize()
     compile_seconds = learner.compile_seconds

@@ -52,7 +52,7 @@ def main(cfg) -> None:
     seeds = [cfg.seed + k for k in range(cfg.n_seeds)]
     run = pipeline.train(plant, model, seeds, cfg.data.n_train, noise_seed=cfg.seed, workers=cfg.workers,
                          log_dir=run_dir if cfg.log.tensorboard else None, log_every=cfg.log.every,
-                         progress=cfg.log.progress)
+                         progress=cfg.log.progress, compile=cfg.compile)
     learner = run.learner
     pipeline.save(run_dir / "checkpoint.safetensors", learner, plant, seeds, config)
 
@@ -65,6 +65,7 @@ def main(cfg) -> None:
     results = {"model": learner.name, "n_seeds": cfg.n_seeds, "seeds": seeds, "n_train": cfg.data.n_train,
                "n_test": ev.n_test, "device": str(device), "dtype": cfg.dtype,
                "train_seconds": run.train_seconds, "data_seconds": run.data_seconds, "eval_seconds": eval_seconds,
+               "compile": bool(cfg.compile), "compile_seconds": run.compile_seconds,
                "mm_per_px": plant.rig.mm_per_px((plant.box_lo + plant.box_hi) / 2),
                # what the learner cost a real robot: plant observations (moves) per training sample
                "robot_moves_per_sample": float(learner.robot_moves_per_sample.mean())}

@@ -169,6 +169,9 @@ class Learner:
     def winner(self, u: torch.Tensor) -> torch.Tensor:
         """Eq. (6): mu = argmin_gamma ||u_t - w_gamma||.  u [S, T, 4] -> mu [S, T]."""
         w = self.state["w"]  # [S, L, 4]
+        if u.shape[1] == 1:  # a training step: ||w - u||^2 [S, 1, L], one fused kernel when compiled
+            # (baddbmm there is an extern call that took ~0.5 ms of a ~1.8 ms compiled sc step)
+            return (w - u).square().sum(-1).argmin(dim=-1).unsqueeze(1)
         # ||w||^2 - 2 u.w  [S, T, L] (||u||^2 is the same for every gamma), fused in one op
         d2 = torch.baddbmm(w.square().sum(-1).unsqueeze(1), u, w.transpose(1, 2), alpha=-2)
         return d2.argmin(dim=-1)
@@ -194,13 +197,14 @@ class Learner:
             x_train: Optional[torch.Tensor] = None,
             on_log: Optional[Callable[[int, Dict[str, torch.Tensor]], None]] = None, log_every: int = 1000,
             progress=None, t_offset: int = 0, streams: Optional[Dict[str, torch.Tensor]] = None,
-            compile: bool = False) -> None:
+            compile: bool = False, sync_check: bool = False) -> None:
         """Train on the data streams u_train [S, N, 4], theta_train [S, N, 6] (unit), one sample per
         seed per step.  on_log(t, means) gets per-seed running means [S] every log_every steps:
         err_px (the step's fine move vs its target) and, given x_train [S, N, 3] m, err_mm.
         streams: the learner's random streams [S, N, ...] (see draw_streams).  compile: run the
         step compiled by torch.compile(fullgraph=True, dynamic=False), one graph per shape_key
-        (see vmc_torch.learners.compiled); the seconds spent compiling are `self.compile_seconds`."""
+        (see vmc_torch.learners.compiled); the seconds spent compiling are `self.compile_seconds`.
+        sync_check (CUDA): every step runs under torch.cuda.set_sync_debug_mode("error")."""
         from .compiled import StepRunner
 
         streams = streams or {}
@@ -212,7 +216,8 @@ class Learner:
         u_half = plant.norm.u_half.to(u_train)
         running: Dict[str, torch.Tensor] = {}
         robot_moves = torch.zeros(S, device=self.device, dtype=self.dtype)
-        step = StepRunner(self.step, self.shape_key, compile and self.compilable(plant), self.device)
+        step = StepRunner(self.step, self.shape_key, compile and self.compilable(plant), self.device,
+                          sync_check=sync_check)
         ts = torch.arange(t_offset, t_offset + N, device=self.device, dtype=torch.float64).to(self.dtype)  # [N]
         t, next_check = 0, 0
         while t < N:

@@ -13,6 +13,7 @@ CUDA) it says so in one line and runs the eager step.
 """
 from __future__ import annotations
 
+import importlib
 import sys
 import time
 from typing import Callable, Dict, Hashable, Optional
@@ -32,7 +33,7 @@ def compile_support(device) -> Optional[str]:
     """None where inductor can compile for `device`, else why it cannot (one line)."""
     dev = torch.device(device)
     try:
-        import torch._inductor  # noqa: F401
+        importlib.import_module("torch._inductor")
     except Exception as err:  # pragma: no cover - a torch build without inductor
         return f"torch inductor is not available ({err})"
     if dev.type == "cpu":
@@ -64,7 +65,9 @@ class StepRunner:
     key(): the learner's shape key (what the compiled graph depends on besides the inputs'
     shapes); a call under a key not seen before is timed into `compile_seconds`."""
 
-    def __init__(self, step: Callable, key: Callable[[], Hashable], compile: bool, device, log=None):
+    def __init__(self, step: Callable, key: Callable[[], Hashable], compile: bool, device, log=None,
+                 sync_check: bool = False):
+        self.sync_check = sync_check and torch.device(device).type == "cuda"  # a host sync in a step raises
         self.eager = step
         self.key = key
         self.compile_seconds = 0.0
@@ -83,6 +86,15 @@ class StepRunner:
         self._log = log or _warn
 
     def __call__(self, *args, **kwargs) -> Dict[str, torch.Tensor]:
+        if not self.sync_check:
+            return self._call(*args, **kwargs)
+        torch.cuda.set_sync_debug_mode("error")
+        try:
+            return self._call(*args, **kwargs)
+        finally:
+            torch.cuda.set_sync_debug_mode("default")
+
+    def _call(self, *args, **kwargs) -> Dict[str, torch.Tensor]:
         if not self.compiled:
             return self.eager(*args, **kwargs)
         key = self.key()

@@ -1,0 +1,131 @@
+"""Training throughput: train_seconds and steps/s for each learner x n_seeds x device x compile,
+through the library (vmc_torch.pipeline.train), written as one Markdown table with the machine.
+
+    PYTHONPATH=. python scripts/bench_train.py                      # 50,000 samples, 1/20/100 seeds
+    PYTHONPATH=. python scripts/bench_train.py --n-train 5000 --seeds 1,20 --learners sc
+    PYTHONPATH=. python scripts/bench_train.py --eval                # + isolated eval, 20 seeds x 20,000 x 3 x 5
+
+A step trains every seed on one sample: steps/s = n_train / train_seconds, seed-steps/s = S x
+that.  compile_seconds (torch.compile's, cached across runs by inductor's FX graph cache) are
+apart from train_seconds.  Every configuration runs --repeat times in this one invocation, so
+the rows compare under the same load; the table gives min and median.  On a GPU (cuda in
+--devices) 1,000 seeds are added, timings are synchronised (pipeline.train) and every step runs
+under torch.cuda.set_sync_debug_mode("error") (a host sync inside a step fails the run).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from vmc_torch import pipeline
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def machine(devices) -> str:
+    lines = [f"- CPU: {cpu_model()}, {os.cpu_count()} cores; torch {torch.__version__}; "
+             f"python {platform.python_version()}; load average at start {os.getloadavg()[0]:.1f}"]
+    if "cuda" in devices and torch.cuda.is_available():
+        lines.append(f"- GPU: {torch.cuda.get_device_name()}")
+    else:
+        lines.append("- GPU: none here (cuda rows are left to this script on a machine with one)")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n-train", type=int, default=50_000)
+    ap.add_argument("--seeds", default="1,20,100", help="n_seeds list (cuda adds 1000)")
+    ap.add_argument("--learners", default="ksom,sc_paper,sc")
+    ap.add_argument("--devices", default="cuda,cpu" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--compile", default="off,on", help="off,on | off | on")
+    ap.add_argument("--repeat", type=int, default=1)
+    ap.add_argument("--workers", type=int, default=0, help="CPU processes (0: pipeline's auto sharding)")
+    ap.add_argument("--eval", action="store_true", help="also time isolated evaluation (sc, 20 seeds)")
+    ap.add_argument("--eval-test", type=int, default=20_000)
+    ap.add_argument("--out", default="results/bench_train.md")
+    args = ap.parse_args(argv)
+    devices = args.devices.split(",")
+    learners = args.learners.split(",")
+    seeds_list = [int(s) for s in args.seeds.split(",")]
+    modes = [m == "on" for m in args.compile.split(",")]
+    rows = []
+    started = time.strftime("%Y-%m-%d %H:%M")
+    for dev in devices:
+        plant = pipeline.make_plant({"urdf": "powercube.urdf", "end_link": "tool"},
+                                    _camera(), {}, device=dev, dtype=torch.float32)
+        ns = seeds_list + ([1000] if dev.startswith("cuda") and 1000 not in seeds_list else [])
+        for name in learners:
+            for S in ns:
+                for comp in modes:
+                    runs = []
+                    # as the train entry point (threads=0): one thread for up to 2 seeds, else every
+                    # core (a sharded run's workers take one each)
+                    torch.set_num_threads(1 if S <= 2 else os.cpu_count() or 1)
+                    torch.set_flush_denormal(True)
+                    for r in range(args.repeat):
+                        out = pipeline.train(plant, {"name": name}, list(range(S)), args.n_train,
+                                             workers=args.workers, compile=comp,
+                                             sync_check=dev.startswith("cuda"))
+                        runs.append((out.train_seconds, out.compile_seconds))
+                        print(f"{dev} {name} S={S} compile={'on' if comp else 'off'} run {r}: "
+                              f"train {out.train_seconds:.2f} s, compile {out.compile_seconds:.2f} s",
+                              file=sys.stderr, flush=True)
+                    tr = [x[0] for x in runs]
+                    rows.append((dev, name, S, "on" if comp else "off", min(tr), statistics.median(tr),
+                                 max(x[1] for x in runs), len(runs)))
+    eval_line = ""
+    if args.eval:
+        dev = devices[-1]
+        plant = pipeline.make_plant({"urdf": "powercube.urdf", "end_link": "tool"}, _camera(), {}, device=dev)
+        out = pipeline.train(plant, {"name": "sc"}, list(range(20)), args.n_train, workers=args.workers)
+        t0 = time.perf_counter()
+        pipeline.evaluate_isolated(out.learner, plant, args.eval_test, ["la", "ma", "mc"], 5)
+        if dev.startswith("cuda"):
+            torch.cuda.synchronize()
+        ev = time.perf_counter() - t0
+        eval_line = (f"\nIsolated evaluation (pipeline.evaluate_isolated, {dev}): sc, 20 seeds trained on "
+                     f"{args.n_train:,} samples, {args.eval_test:,} targets x 3 criteria x 5 fine steps: "
+                     f"**{ev:.1f} s**\n")
+        print(eval_line, file=sys.stderr)
+    table = ["| device | learner | n_seeds | compile | train_seconds min | median | steps/s | seed-steps/s | "
+             "compile_seconds |", "|---|---|---|---|---|---|---|---|---|"]
+    for dev, name, S, comp, lo, med, cs, k in rows:
+        table.append(f"| {dev} | {name} | {S} | {comp} | {lo:.2f} | {med:.2f} | {args.n_train / lo:,.0f} | "
+                     f"{S * args.n_train / lo:,.0f} | {cs:.1f} |")
+    text = (f"# Training throughput\n\n`PYTHONPATH=. python scripts/bench_train.py {' '.join(argv or sys.argv[1:])}`"
+            f" ({started}); n_train = {args.n_train:,} samples per seed, {args.repeat} run(s) per row "
+            f"(min / median of train_seconds), workers = {args.workers} (0: one process per core for more "
+            f"than 2 seeds on a CPU).\n\n{machine(devices)}\n\n" + "\n".join(table) + "\n" + eval_line +
+            "\ncompile_seconds: the calls that compiled (first call per shape), apart from train_seconds; "
+            "inductor's FX graph cache keeps them across runs (a warm cache pays tracing and loading only).\n")
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(text)
+    print(text)
+
+
+def _camera():
+    import yaml
+
+    from vmc_torch.paths import conf_dir
+
+    return yaml.safe_load((conf_dir() / "camera" / "default.yaml").read_text())
+
+
+if __name__ == "__main__":
+    main()

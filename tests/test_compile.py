@@ -1,0 +1,91 @@
+"""The training step of every learner compiles as one graph (fullgraph=True: no graph breaks,
+no host syncs) and the compiled step trains to the eager step's state.
+
+Tracing with fullgraph=True and the aot_eager backend (dynamo + AOTAutograd's functionalised
+graph, run by aten) checks every learner in seconds; inductor (C++ codegen, ~60 s per graph on
+a cold cache on a 2-core CPU, seconds once inductor's FX graph cache holds it) runs for sc, whose
+graph holds sc_paper's and the plant's, through Learner.fit(compile=True) as training does.
+"""
+import pytest
+import torch
+
+from vmc_torch.learners import UnitPlant, build_learner
+from vmc_torch.learners.compiled import StepRunner, compile_support
+from vmc_torch.pipeline import make_training_data, seed_generators
+from vmc_torch.plant import Plant
+
+N_STEPS = 200
+LEARNERS = ("ksom", "sc_paper", "sc")
+
+
+@pytest.fixture(scope="module")
+def plant64():
+    return Plant.default(dtype=torch.float64)
+
+
+def _setup(plant, name, S=2, n=N_STEPS):
+    seeds = list(range(S))
+    theta, _, u = make_training_data(plant, seeds, n)
+    lr = build_learner(name, S, n, plant.n_joints, "cpu", torch.float64, lattice=[3, 3, 3])
+    lr.init_state(seed_generators(seeds, "cpu", 0))
+    per = [lr.draw_streams(n, g) for g in seed_generators(seeds, "cpu", 2)]
+    streams = {k: torch.stack([p[k] for p in per]) for k in (per[0] if per else {})}
+    norm = plant.normaliser
+    return lr, UnitPlant(plant, limiter=lr.limiter), norm.u_to_unit(u), norm.theta_to_unit(theta), streams
+
+
+def _train(lr, up, U, TH, streams, step):
+    """fit's loop (prepare_chunk between chunks), with a given step callable."""
+    N, t, nxt = U.shape[1], 0, 0
+    while t < N:
+        if t == nxt:
+            nxt = t + max(1, lr.prepare_chunk(t, N - t))
+        step(torch.tensor(float(t), dtype=lr.dtype), U[:, t], TH[:, t], up, **{k: v[:, t] for k, v in streams.items()})
+        t += 1
+    return lr.state
+
+
+def _assert_close(a, b, tol=1e-5):
+    assert a.keys() == b.keys()
+    for k in a:
+        if a[k].is_floating_point():
+            err = (a[k] - b[k]).abs().max().item()
+            assert err <= tol, f"{k}: compiled and eager differ by {err:.3g}"
+        else:
+            assert torch.equal(a[k], b[k]), k
+
+
+@pytest.mark.parametrize("name", LEARNERS)
+def test_step_is_one_graph_and_matches_eager(plant64, name):
+    """fullgraph=True raises on any graph break; 200 steps (several chunks and windows) agree."""
+    torch._dynamo.reset()
+    lr_e, up, U, TH, st = _setup(plant64, name)
+    ref = _train(lr_e, up, U, TH, st, lr_e.step)
+    lr_c, up, U, TH, st = _setup(plant64, name)
+    compiled = torch.compile(lr_c.step, fullgraph=True, dynamic=False, backend="aot_eager")
+    got = _train(lr_c, up, U, TH, st, compiled)
+    _assert_close(ref, got)
+
+
+@pytest.mark.skipif(compile_support("cpu") is not None, reason=f"inductor cannot compile here: {compile_support('cpu')}")
+def test_fit_compiled_with_inductor_matches_eager(plant64):
+    """Learner.fit(compile=True) (inductor, fullgraph) trains sc to the eager state to 1e-5."""
+    torch._dynamo.reset()
+    lr_e, up, U, TH, st = _setup(plant64, "sc")
+    lr_e.fit(U, TH, up, streams=st)
+    lr_c, up, U, TH, st = _setup(plant64, "sc")
+    lr_c.fit(U, TH, up, streams=st, compile=True)
+    assert lr_c.compiled, "fit(compile=True) fell back to the eager step"
+    assert lr_c.compile_seconds > 0
+    _assert_close(lr_e.state, lr_c.state)
+
+
+def test_step_runner_falls_back_without_a_compiler(monkeypatch, capsys):
+    """No compiler: one line on stderr, and the eager step runs."""
+    import vmc_torch.learners.compiled as compiled
+
+    monkeypatch.setattr(compiled, "compile_support", lambda device: "no C++ compiler (test)")
+    runner = StepRunner(lambda x: x + 1, lambda: 0, compile=True, device="cpu")
+    assert not runner.compiled and runner(1) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["compile=true: no C++ compiler (test); training runs the eager step"]
