@@ -87,7 +87,7 @@ def _cli(module, args, cwd):
 
 def test_ibvs_checkpoint_deployed_on_the_imperfect_plant(tmp_path):
     run_dir = tmp_path / "ibvs"
-    proc = _cli("vmc_torch.train", ["model=ibvs", "eval.n_test=100", "eval.fine_steps=3", "log.progress=false",
+    proc = _cli("vmc_torch.train", ["model=ibvs", "n_seeds=3", "eval.n_test=100", "eval.fine_steps=3", "log.progress=false",
                                     f"hydra.run.dir={run_dir}"], tmp_path)
     assert proc.returncode == 0, proc.stderr[-2000:]
     exact = json.loads((run_dir / "results.json").read_text())["tasks"]["isolated"]["la"]

@@ -80,7 +80,9 @@ def train(plant: Plant, model: Mapping, seeds: Sequence[int], n_train: int, *, n
     on CUDA every training step runs under torch.cuda.set_sync_debug_mode("error")."""
     seeds = list(seeds)
     noise_seed = seeds[0] if noise_seed is None else noise_seed
-    shards = shard_seeds(seeds, workers, plant.device)
+    name, _ = model_options(model)
+    # a model-based learner trains nothing: no processes to shard over
+    shards = [seeds] if get_learner(name).model_based else shard_seeds(seeds, workers, plant.device)
     if len(shards) == 1:
         return _train_batch(plant, model, seeds, n_train, noise_seed, log_dir, log_every, progress, compile,
                             sync_check)
