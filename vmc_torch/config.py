@@ -132,6 +132,28 @@ class TaskConf:
     name: str = "isolated"  # isolated | line | ellipse | csv
     path: Optional[str] = None  # task=csv: a CSV of x,y,z targets (m)
     n_points: Optional[int] = None  # line / ellipse: points along the path (600 / 628 in §5.3)
+    space: str = "world"  # task=csv: world (x,y,z in m) | image (x1,y1,x2,y2 in px, §5.4.2)
+    laps: int = 1  # trajectories: repeat the path this many times (a closed path: lap drift)
+
+
+@dataclass
+class TrackConf:
+    """Trajectory tracking (vmc_torch.tracking.TrackOptions): mode=null is track for model=sc,
+    reach (the paper's protocol) for the other learners."""
+
+    mode: Optional[str] = None  # track | reach
+    far_px: float = 5.0
+    pull: float = 0.5
+    pull_max_rad: float = 0.02
+    step_max_rad: float = 0.1
+    margin: float = 0.1
+    start_room: float = 0.2
+    start_fine_steps: int = 5
+    probe_start: bool = True
+    probe_every: int = 4  # J measured by joint probes every n points (0: Broyden only)
+    jacobian: str = "path"  # path | network | probe
+    reference: str = "start"  # start | network
+    rehearse: bool = False
 
 
 @dataclass
@@ -165,6 +187,8 @@ class EvaluateApp:
     sigma: float = 1.0  # h_gamma spread of Eq. (33), lattice units
     limiter: Optional[bool] = None  # default: as trained
     reach: ReachConf = field(default_factory=ReachConf)  # sc's test-time options (default: as trained)
+    tracking: TrackConf = field(default_factory=TrackConf)  # trajectories (vmc_torch.tracking)
+    figures: bool = True  # trajectories: figures/ in the run directory
     n_test: int = 20_000
     seed: int = 12345
     chunk: int = 8192
@@ -242,6 +266,9 @@ def validate_evaluate_app(cfg) -> None:
         check_positive("task.n_points", cfg.task.n_points, minimum=2)
     if not cfg.sigma > 0:
         raise ConfigError(f"sigma must be > 0, got {cfg.sigma}")
+    check_positive("task.laps", cfg.task.laps)
+    if cfg.task.space not in ("world", "image"):
+        raise ConfigError(f"task.space {cfg.task.space!r} not supported. Available: world, image")
 
 
 register()

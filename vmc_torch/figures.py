@@ -62,3 +62,51 @@ def error_by_step(report: Dict):
     ax.legend(fontsize=7)
     fig.tight_layout()
     return fig
+
+
+def save(fig, path) -> None:
+    """Write a figure as PNG and close it."""
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def trajectory_3d(points: torch.Tensor, reached: Dict[str, torch.Tensor]):
+    """The path in 3-D (Figs. 14a, 16a): targets points [P, 3] m and the positions reached
+    {criterion: [S, P, 3] m}, one panel per criterion; the first seed is drawn."""
+    crits = list(reached)
+    fig = plt.figure(figsize=(4.2 * len(crits), 4.2))
+    for k, c in enumerate(crits):
+        ax = fig.add_subplot(1, len(crits), k + 1, projection="3d")
+        p, r = points.numpy(), reached[c][0].numpy()
+        ax.plot(p[:, 0], p[:, 1], p[:, 2], "-", c="0.5", lw=3, alpha=0.5, label="target")
+        ax.plot(r[:, 0], r[:, 1], r[:, 2], "-", c="C3", lw=1, label="reached (seed 1)")
+        err = 1000 * (reached[c] - points).norm(dim=-1)
+        ax.set_title(f"{c}: mean {float(err.mean()):.2f} mm over {reached[c].shape[0]} seeds", fontsize=9)
+        ax.set_xlabel("x (m)"), ax.set_ylabel("y (m)"), ax.set_zlabel("z (m)")
+        if k == 0:
+            ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    return fig
+
+
+def joint_angles(theta: Dict[str, torch.Tensor], lower: Optional[torch.Tensor] = None,
+                 upper: Optional[torch.Tensor] = None):
+    """The joint angles against the point index (Figs. 14b, 16b): {criterion: [S, P, n] rad}, one
+    panel per criterion; the first seed drawn, the spread over seeds (min-max) shaded."""
+    crits = list(theta)
+    fig, axes = plt.subplots(1, len(crits), figsize=(4.6 * len(crits), 3.8), squeeze=False)
+    for k, c in enumerate(crits):
+        ax = axes[0, k]
+        th = theta[c]
+        idx = range(th.shape[1])
+        for j in range(th.shape[-1]):
+            if th.shape[0] > 1:
+                ax.fill_between(idx, th[:, :, j].amin(0).numpy(), th[:, :, j].amax(0).numpy(), color=f"C{j}", alpha=0.12, lw=0)
+            ax.plot(idx, th[0, :, j].numpy(), c=f"C{j}", lw=1.2, label=f"theta{j + 1}")
+        step = float((th[:, 1:] - th[:, :-1]).abs().max()) if th.shape[1] > 1 else 0.0
+        ax.set_title(f"{c}: largest step between points {step:.3f} rad", fontsize=9)
+        ax.set_xlabel("point"), ax.set_ylabel("joint angle (rad)")
+        ax.grid(True, alpha=0.3)
+    axes[0, 0].legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    return fig

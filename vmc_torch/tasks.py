@@ -35,36 +35,54 @@ def ellipse_points(n: int = 628) -> torch.Tensor:
     return torch.stack([x, 0.5 + 0.2 * torch.cos(t), 5 / 6 * (x + 0.3)], dim=-1)
 
 
-def csv_points(path: str | Path, plant) -> torch.Tensor:
-    """A CSV of Cartesian targets x,y,z in metres (one per row; a header row is allowed) -> [n, 3].
-    Non-numeric or non-finite cells and targets outside the workspace box are refused."""
+def csv_points(path: str | Path, plant, space: str = "world") -> torch.Tensor:
+    """A CSV of targets, one per row (a header row is allowed), tracked in order: space="world"
+    x,y,z in metres -> [n, 3] m; space="image" x1,y1,x2,y2 in pixels (§5.4.2) -> [n, 4] px.
+    Non-numeric or non-finite cells, a wrong column count, targets outside the workspace box or
+    not visible in both cameras (pixels: outside either image) are refused with one line."""
+    cols, what = (3, "x,y,z (m)") if space == "world" else (4, "x1,y1,x2,y2 (px)")
     p = Path(path)
     if not p.is_file():
         raise DataError(f"task.path: no such CSV file {str(p)!r}")
     rows = []
-    for lineno, line in enumerate(p.read_text().splitlines(), start=1):
+    try:
+        text = p.read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise DataError(f"task.path: cannot read {str(p)!r} as text ({err})") from None
+    for lineno, line in enumerate(text.splitlines(), start=1):
         cells = [c.strip() for c in line.split(",")]
         if not line.strip():
             continue
-        if len(cells) != 3:
-            raise DataError(f"{p}:{lineno}: expected 3 columns x,y,z (m), got {len(cells)}")
+        if len(cells) != cols:
+            raise DataError(f"{p}:{lineno}: expected {cols} columns {what}, got {len(cells)}")
         try:
             values = [float(c) for c in cells]
         except ValueError:
             if lineno == 1 and not rows:
                 continue  # header
-            raise DataError(f"{p}:{lineno}: non-numeric value in {line.strip()!r}; expected x,y,z in metres") from None
+            raise DataError(f"{p}:{lineno}: non-numeric value in {line.strip()!r}; expected {what}") from None
         if not all(math.isfinite(v) for v in values):
             raise DataError(f"{p}:{lineno}: non-finite value in {line.strip()!r}")
         rows.append(values)
     if not rows:
-        raise DataError(f"{p}: no targets (expected rows x,y,z in metres)")
+        raise DataError(f"{p}: no targets (expected rows {what})")
     x = torch.tensor(rows, dtype=torch.float64)
+    if space == "image":
+        size = plant.rig.image_size.to(torch.float64).cpu()
+        inside = ((x >= 0) & (x <= size)).all(dim=-1)
+        if not bool(inside.all()):
+            i = int((~inside).nonzero()[0, 0])
+            raise DataError(f"{p}: target {i + 1} {rows[i]} px is outside the images (0..{size.tolist()})")
+        return x
     inside = plant.in_box(x.to(plant.box_lo))
     if not bool(inside.all()):
         i = int((~inside).nonzero()[0, 0])
         lo, hi = plant.box_lo.tolist(), plant.box_hi.tolist()
         raise DataError(f"{p}: target {i + 1} {rows[i]} is outside the workspace box lo={lo} hi={hi} m")
+    seen = plant.rig.visible(x.to(plant.box_lo))
+    if not bool(seen.all()):
+        i = int((~seen).nonzero()[0, 0])
+        raise DataError(f"{p}: target {i + 1} {rows[i]} is not visible in both cameras")
     return x
 
 
