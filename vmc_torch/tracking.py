@@ -7,27 +7,32 @@ Two modes, both sequential over the points and tensor ops over the batch B = cri
 - ``reach`` (the paper's protocol, and sc_paper's reproduction): every point is a full reach
   (coarse move Eq. (27), or Eqs. (32)-(33) with the neighbourhood, then fine moves Eq. (28)) from
   where the arm was left, with the learner's own online learning (`adapt`).
-- ``track`` (sc's default): the network chooses the branch at the first point (by the criterion)
-  and supplies the Jacobian; after that, a point near the arm starts from where the arm *is*:
+- ``track`` (sc's default): the network chooses the branch at the first point and supplies the
+  first guess; after that, a point near the arm starts from where the arm *is*:
 
-    J      the image Jacobian du/dtheta [4, 6] of this path: at a coarse move, the pseudo-inverse
-           of the network's A (rank 3), then refined by Broyden's secant update from every move
-           the arm makes (Broyden 1965; Eq. (26) in the forward direction, so moves with no image
-           change -- self-motion -- teach it too).
-    move 0 dtheta = A (u_t - v) + k N (theta_ref - theta),  A = pinv3(J), N = I - A J:
-           a Newton step towards the target plus a pull, inside J's null space (so it does not
-           move the image to first order), towards theta_ref: the network's coarse output for the
-           target in the arm's own branch (the winner's candidate theta^j + A^j (u_t - v^j) nearest
-           to the arm's configuration, taken only while it is within K of it: same branch).
-           The pull is scaled to at most `pull_max_rad` per joint, so a jump of theta_ref (a new
-           winner) becomes a short ramp, never a joint step.
-    fine   dtheta = A (u_t - v) (Eq. (28) with the path's A), `fine_steps` times.
+    start  the criterion chooses among the winner's coarse outputs theta^j + A^j (u_t - v^j)
+           (sc: around each sub-cluster's image anchor, limit-aware; the criterion judges these
+           answers, not the centres), leaving out answers within `start_room` of a joint limit;
+           a coarse move there, J measured by one small move of each joint (`probe_start`), and
+           `start_fine_steps` Newton moves: the arm is on the path.
+    J      the image Jacobian du/dtheta [4, 6] of this path: refined by Broyden's secant update
+           from every move the arm makes (forward direction, so self-motion teaches it too), and
+           re-measured by joint probes every `probe_every` points (0: Broyden alone).
+    move 0 dtheta = A (u_t - v) + N pull + N back,  A = pinv3(J) weighted away from the limits
+           (a joint within `margin` of a limit and heading for it counts less, 0 on it), N = the
+           null space of J: a Newton step to the target plus self-motion that does not move the
+           image to first order: `pull` (gain, capped at `pull_max_rad` per joint) towards the
+           configuration the path started in (reference=start: a fixed potential, so the
+           configuration is a function of the position and closed paths close; reference=network:
+           the network's coarse output in the arm's branch, found from answer to answer along the
+           path), and `back` inside `margin` of the limits. The whole move is capped at
+           `step_max_rad` per joint and kept inside the limits.
+    fine   dtheta = A (u_t - v), `fine_steps` times (Eq. (28) with the path's J); online learning
+           applies Eq. (26) to the sub-cluster the arm is in from the first fine move.
 
-  The pull ties the self-motion to the position (theta_ref is a function of u_t), so the pseudo-
-  inverse's drift on closed paths (Klein & Huang 1983) is removed: closed paths close, and lap
-  after lap the configuration repeats. A target farther than `far_px` from where the arm is seen
-  (the first point, a jump in the path, or a point the arm could not follow) takes the network's
-  coarse move by the criterion instead (branch chosen anew), and J restarts from its A.
+  A target farther than `far_px` from where the arm is seen (a jump in the path, or a point the
+  arm could not follow) takes the network's coarse move by the criterion instead (the branch is
+  chosen anew), and J restarts from the network's A.
 
 The learner only commands joint angles and reads pixels: no model Jacobian.
 """
