@@ -24,6 +24,15 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+NOTES = """Regenerate: `bash scripts/tracking_report.sh SC_CKPT SC_PAPER_CKPT` (4-seed checkpoints, 50,000 samples;
+every row `python -m vmc_torch.evaluate checkpoint=... task=line|ellipse fine_steps=1 online=true`, all criteria
+and seeds in one pass). `mm (CSV)` is recomputed from trajectory_<task>_<crit>.csv with the plant's forward
+kinematics. Joint steps are between consecutive points (the first point excluded), max over seeds and joints.
+Tracking moves per point: the move from where the arm is and one fine move (2), plus 6 joint probes every
+4 points (1.5); `J by Broyden only` (tracking.probe_every=0) makes 2. The reach-per-point rows are chaotic:
+float rounding (batching criteria together vs one at a time) moves their means by tenths of a mm.
+"""
+
 PAPER = {"line": {"la": (2.91, 0.75), "ma": (2.70, 0.63), "mc": (34.78, 9.74)},
          "ellipse": {"la": (1.44, 0.42), "ma": (1.28, 0.42), "mc": (22.78, 6.82)}}
 
@@ -79,7 +88,7 @@ def main() -> None:
         configs.append(("sc_paper, a reach per point, Eqs. (32)-(33) (§4.5)", a.sc_paper, "sc_paper", []))
     head = ("| run | criterion | mm mean | mm (CSV) | mm max | px mean | max joint step (rad) | steps > 7° | "
             "closing gap (rad) | robot moves / point |\n|---|---|---|---|---|---|---|---|---|---|")
-    md = []
+    md = [NOTES]
     for task, table in (("line", "Table IV: the straight line, Eq. (34), 600 points"),
                         ("ellipse", "Table V: the ellipse, Eq. (35), 628 points")):
         lines = [f"### {table}; one fine step per point, online learning on", "", head]
