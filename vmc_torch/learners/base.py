@@ -137,6 +137,16 @@ class Learner:
         self.state: Dict[str, torch.Tensor] = {}
         self.seeds = torch.arange(n_seeds, device=self.device)  # [S] for gathering per seed
 
+    def replicate(self, n: int) -> "Learner":
+        """A learner of n x n_seeds networks: this one's state repeated n times along the seed axis
+        (block-major: network b = c n_seeds + s is a copy of network s), the same options."""
+        other = type(self)(self.n_seeds * n, self.n_train, self.n_joints, self.device, self.dtype,
+                           **asdict(self.options))
+        other.load_state_dict({k: v.repeat(n, *([1] * (v.dim() - 1))) for k, v in self.state.items()})
+        if self.model_based:
+            other.set_model(self.model)
+        return other
+
     @classmethod
     def test_time_options(cls) -> List[str]:
         """The options that may change on a trained network (evaluate's reach.<option>)."""

@@ -100,30 +100,12 @@ class IBVS(Learner):
         th = self.norm.theta_from_unit(theta_unit.to(torch.float64))
         x = model.position(th)
         J_pos = model.robot.jacobian(th) * self.norm.theta_half  # [..., 3, n] m per unit
-        J_img = self._projection_jacobian(x) / self.norm.u_half.unsqueeze(-1)  # [..., 4, 3] unit per m
+        J_img = model.projection_jacobian(x) / self.norm.u_half.unsqueeze(-1)  # [..., 4, 3] unit per m
         return (J_img @ J_pos).to(theta_unit.dtype)
 
-    def _projection_jacobian(self, x: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
-        """d project / d x [..., 4, 3] px/m by central differences (float64)."""
-        model = self.model
-        cols = []
-        for i in range(3):  # one column per Cartesian axis
-            d = torch.zeros(3, dtype=x.dtype, device=x.device)
-            d[i] = eps
-            cols.append((model.project(x + d) - model.project(x - d)) / (2 * eps))
-        return torch.stack(cols, dim=-1)
-
     def triangulate(self, u_unit: torch.Tensor) -> torch.Tensor:
-        """The 3-D point [..., 3] m the model's two cameras see at u_unit [..., 4] (least squares,
-        Gauss-Newton from the workspace centre)."""
-        model = self._need_model()
-        u_px = self.norm.u_from_unit(u_unit.to(torch.float64))
-        x = ((model.box_lo + model.box_hi) / 2).expand(*u_px.shape[:-1], 3).clone()
-        for _ in range(self.triangulate_iters):
-            J = self._projection_jacobian(x)  # [..., 4, 3]
-            r = u_px - model.project(x)
-            x = x + torch.linalg.lstsq(J, r.unsqueeze(-1)).solution.squeeze(-1)
-        return x
+        """The 3-D point [..., 3] m the model's two cameras see at u_unit [..., 4] (Plant.triangulate)."""
+        return self._need_model().triangulate(self.norm.u_from_unit(u_unit.to(torch.float64)), self.triangulate_iters)
 
     def inverse_kinematics(self, x_target: torch.Tensor, theta_start: torch.Tensor, null_pull: bool) -> torch.Tensor:
         """Damped least squares on the model: theta_unit [..., n] with position(theta) near x_target

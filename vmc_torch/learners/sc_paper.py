@@ -292,11 +292,18 @@ class SubclusterSOM(Learner):
             return
         c, mu = self.candidates(u, theta_current)
         beta = choose(c, criterion)  # [S, T]
-        idx = self.seeds.view(-1, 1)
         eta_a = self.schedules.pairs["eta_a"][1]  # the final rate of Eq. (16)
-        self.state["A"][idx, mu, beta] = broyden_update(self.state["A"][idx, mu, beta], result.theta[1] - result.theta[0],
-                                                        result.v[1] - result.v[0], rate=eta_a)
-        self._cond = None
+        self.update_jacobian(mu, beta, result.theta[1] - result.theta[0], result.v[1] - result.v[0], eta_a)
+
+    def update_jacobian(self, mu: torch.Tensor, beta: torch.Tensor, dtheta: torch.Tensor, dv: torch.Tensor,
+                        rate: float) -> None:
+        """Eq. (26) on the sub-clusters (mu, beta) [S, ...] from one move each (dtheta [S, ..., 6],
+        dv [S, ..., 4]); the cached cond(A) follows."""
+        idx = self.seeds.view(-1, *([1] * (mu.dim() - 1)))
+        A_new = broyden_update(self.state["A"][idx, mu, beta], dtheta, dv, rate=rate)
+        self.state["A"][idx, mu, beta] = A_new
+        if self._cond is not None:
+            self._cond[idx, mu, beta] = condition_number(A_new)
 
     def subcluster_counts(self) -> torch.Tensor:
         """count [S, L]: N_gamma of every neuron."""

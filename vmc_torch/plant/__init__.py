@@ -130,6 +130,23 @@ class Plant:
             u = torch.round(u)
         return u
 
+    def projection_jacobian(self, x: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
+        """d project / d x [..., 4, 3] px/m at x [..., 3] m, by central differences in float64."""
+        x = x.to(torch.float64)
+        proj = lambda y: self.view.project(y.to(self.dtype)).to(torch.float64)
+        eye = torch.eye(3, dtype=torch.float64, device=x.device)
+        return torch.stack([(proj(x + eps * eye[i]) - proj(x - eps * eye[i])) / (2 * eps) for i in range(3)], -1)
+
+    def triangulate(self, u: torch.Tensor, iters: int = 10) -> torch.Tensor:
+        """The world point [..., 3] m (float64) the two cameras see at u [..., 4] px: least squares
+        by Gauss-Newton from the workspace box's centre."""
+        u = u.to(device=self.device, dtype=torch.float64)
+        x = ((self.box_lo + self.box_hi) / 2).to(torch.float64).expand(*u.shape[:-1], 3).clone()
+        for _ in range(iters):  # Gauss-Newton iterations, not a batch axis
+            r = u - self.view.project(x.to(self.dtype)).to(torch.float64)
+            x = x + torch.linalg.lstsq(self.projection_jacobian(x), r.unsqueeze(-1)).solution.squeeze(-1)
+        return x
+
     def in_box(self, x: torch.Tensor) -> torch.Tensor:
         """[..., 3] m -> [...] bool: inside the workspace box."""
         check_last_dim(x, 3, "x")
