@@ -4,7 +4,7 @@ Only the entry points read config; library functions take plain arguments.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, make_dataclass
+from dataclasses import dataclass, field, fields, make_dataclass
 from typing import Any, Dict, List, Optional, get_type_hints
 
 from hydra.core.config_store import ConfigStore
@@ -123,24 +123,17 @@ class TaskConf:
     laps: int = 1  # trajectories: repeat the path this many times (a closed path: lap drift)
 
 
-@dataclass
-class TrackConf:
-    """Trajectory tracking (vmc_torch.tracking.TrackOptions): mode=null is track for model=sc,
-    reach (the paper's protocol) for the other learners."""
+def track_schema() -> type:
+    """evaluate's `tracking.<option>`: vmc_torch.tracking.TrackOptions' fields (None: its default;
+    mode None: track for model=sc, reach, the paper's protocol, for the other learners)."""
+    from .tracking import TrackOptions
 
-    mode: Optional[str] = None  # track | reach
-    far_px: float = 5.0
-    pull: float = 0.5
-    pull_max_rad: float = 0.02
-    step_max_rad: float = 0.1
-    margin: float = 0.1
-    start_room: float = 0.2
-    start_fine_steps: int = 5
-    probe_start: bool = True
-    probe_every: int = 4  # J measured by joint probes every n points (0: Broyden only)
-    jacobian: str = "path"  # path | network | probe
-    reference: str = "start"  # start | network
-    rehearse: bool = False
+    hints = get_type_hints(TrackOptions)
+    return make_dataclass("TrackConf", [(f.name, Optional[hints[f.name]], field(default=None))
+                                        for f in fields(TrackOptions) if f.name not in ("neighbourhood", "sigma")])
+
+
+TrackConf = track_schema()
 
 
 @dataclass
