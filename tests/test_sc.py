@@ -728,3 +728,51 @@ def test_probe_and_restart_rescue_stalled_reaches(plant):
 def test_bad_stall_options_raise_config_error(option, value):
     with pytest.raises(ConfigError, match=f"model.{option}"):
         RedundantSOM(1, 10, lattice=[2, 2, 2], **SCHED, dtype=F64, **{option: value})
+
+
+# ------------------------------------------------------------------------------------ issue 13 options
+def test_fine_jacobian_is_least_squares_of_the_fine_pairs_only():
+    """fine_jacobian: A_f = Q_f R_f^-1 over the fine pairs alone (forgetting forget_fine per call),
+    while A keeps both pairs; coarse_pairs=False: A learns from the fine pair alone."""
+    for coarse_pairs in (True, False):
+        lr = RedundantSOM(1, 10, lattice=[2, 2, 2], **SCHED, capacity=2, dtype=F64,
+                          **{**BARE, "forget": 0.9, "ridge": 1e-9, "fine_jacobian": True, "forget_fine": 0.8,
+                             "coarse_pairs": coarse_pairs})
+        g = torch.Generator().manual_seed(3)
+        bank = _hand_bank(lr, g)
+        bank.update(Af=bank["A"].clone(), Rf=bank["R"].clone(), Qf=bank["Q"].clone())
+        A0 = _np(bank["A"][0, 0]).copy()
+        A_true = torch.randn(6, 4, generator=g, dtype=F64)
+        log = []
+        _feed(lr, bank, A_true, 6, g, log)  # logs the coarse pair too (lr.anchor): drop it below
+        fine_only = [p[:1] for p in log]
+        np.testing.assert_allclose(_np(bank["Af"][0, 0]), _wls(A0, lr.ridge, 0.8, fine_only), rtol=0, atol=1e-9)
+        main = log if coarse_pairs else fine_only
+        np.testing.assert_allclose(_np(bank["A"][0, 0]), _wls(A0, lr.ridge, 0.9, main), rtol=0, atol=1e-9)
+        assert float(bank["pairs"][0, 0]) == 6 * len(main[0])
+
+
+def test_branch_anchor_moves_to_the_nearest_anchor_of_the_same_branch():
+    """2x2x2 lattice, one seed: the winner (neuron 0) has one sub-cluster with its anchor 0.3 from u;
+    neighbour 1 holds the same branch (theta 0.05 away) with its anchor 0.1 from u, neighbour 2 another
+    branch (theta 1.0 away) with its anchor at u.  A = 0, so each coarse output is its centre."""
+    lr = RedundantSOM(1, 10, lattice=[2, 2, 2], **SCHED, capacity=2, dtype=F64,
+                      **{**BARE, "min_moves": 0, "limit_aware": False, "branch_anchor": 0.5})
+    lr.init_state([torch.Generator().manual_seed(0)])
+    u = torch.tensor([[[0.2, 0.1, 0.0, 0.0]]], dtype=F64)
+    st = lr.state
+    st["w"][0] = 5.0
+    st["w"][0, 0] = u[0, 0]
+    st["count"][0, :3] = 1
+    st["A"].zero_()
+    st["theta"][0, 0, 0] = 0.1
+    st["theta"][0, 1, 0] = 0.15
+    st["theta"][0, 2, 0] = 1.1
+    st["v"][0, 0, 0] = u[0, 0] + torch.tensor([0.3, 0, 0, 0], dtype=F64)
+    st["v"][0, 1, 0] = u[0, 0] + torch.tensor([0, 0.1, 0, 0], dtype=F64)
+    st["v"][0, 2, 0] = u[0, 0]
+    lr._cond = None
+    theta0, _ = lr.query(u, "ma", None)
+    torch.testing.assert_close(theta0[0, 0], torch.full((6,), 0.15, dtype=F64))
+    theta_off, _ = lr.with_options(branch_anchor=0.0).query(u, "ma", None)
+    torch.testing.assert_close(theta_off[0, 0], torch.full((6,), 0.1, dtype=F64))

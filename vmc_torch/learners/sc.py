@@ -63,11 +63,16 @@ class SCOptions(SubclusterOptions):
     forget: float = 0.9  # RLS forgetting factor
     ridge: float = 1e-4  # RLS ridge (normalised px^2)
     explore: float = 0.05  # Eq. (24): std of the joint perturbation on training fine moves (normalised)
+    coarse_pairs: bool = True  # RLS: A also learns from the coarse pair (anchor -> landing), not only the fine one
+    fine_jacobian: bool = False  # a second RLS Jacobian A_f per sub-cluster from the fine pairs only, for the fine steps
+    forget_fine: float = 0.0  # ... its forgetting factor (0: forget)
     online_anchor_eta: float = 0.5  # online learning: anchors learn the plant's bias from coarse errors (0: off)
     online_anchor_sigma: float = 1.5  # ... over the lattice neighbours, exp(-d^2 / sigma^2)
     min_moves: int = field(default=50, metadata=TEST_TIME)  # A trained on fewer displacement pairs does not compete
     anchor_radius: float = field(default=0.05, metadata=TEST_TIME)  # only anchors this near the nearest compete (normalised px; 0: off)
     max_cond_ratio: float = field(default=2.0, metadata=TEST_TIME)  # only cond(A) <= ratio x the neuron's best competes (0: off)
+    branch_anchor: float = field(default=0.0, metadata=TEST_TIME)  # coarse move from the nearest anchor of the chosen branch among the winner's lattice neighbours (joint tolerance; 0: off)
+    branch_pool: int = field(default=64, metadata=TEST_TIME)  # ... among this many anchors nearest the target
     limit_aware: bool = field(default=True, metadata=TEST_TIME)  # keep every output inside the limits
     backtracks: int = field(default=3, metadata=TEST_TIME)  # halvings of a fine step that made the error worse
     broyden: bool = field(default=True, metadata=TEST_TIME)  # each reach refines its own A (secant)
@@ -83,8 +88,12 @@ class SCOptions(SubclusterOptions):
             raise ConfigError(f"model.jacobian {self.jacobian!r} not supported. Available: {', '.join(JACOBIAN_RULES)}")
         if not 0 < self.forget <= 1:
             raise ConfigError(f"model.forget must be in (0, 1], got {self.forget}")
+        if not 0 <= self.forget_fine <= 1:
+            raise ConfigError(f"model.forget_fine must be in [0, 1] (0: model.forget), got {self.forget_fine}")
         if not self.ridge > 0:
             raise ConfigError(f"model.ridge must be > 0, got {self.ridge}")
+        if self.fine_jacobian and self.jacobian != "rls":
+            raise ConfigError("model.fine_jacobian needs model.jacobian=rls")
         if not self.explore >= 0:
             raise ConfigError(f"model.explore must be >= 0 (normalised joint std), got {self.explore}")
         if self.min_moves < 0 or self.backtracks < 0:
@@ -99,6 +108,8 @@ class SCOptions(SubclusterOptions):
         if self.restarts < 0 or not 0 < self.stall_ratio <= 1 or not self.stall_px >= 0:
             raise ConfigError(f"model.restarts must be >= 0, model.stall_ratio in (0, 1] and model.stall_px >= 0, "
                               f"got {self.restarts}, {self.stall_ratio}, {self.stall_px}")
+        if self.branch_anchor < 0 or self.branch_pool < 1:
+            raise ConfigError(f"model.branch_anchor must be >= 0 and model.branch_pool >= 1, got {self.branch_anchor}, {self.branch_pool}")
         if self.probe < 0 or not 0 < self.probe_step <= 0.5:
             raise ConfigError(f"model.probe must be >= 0 and model.probe_step in (0, 0.5], got {self.probe}, {self.probe_step}")
 
@@ -110,6 +121,12 @@ class RedundantSOM(SubclusterSOM):
     name = "sc"
     Options = SCOptions
     BANK = ("theta", "A", "v", "R", "Q", "pairs")
+    FINE_BANK = ("Af", "Rf", "Qf")  # fine_jacobian: the fine steps' own RLS Jacobian and statistics
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        if self.fine_jacobian:
+            self.BANK = type(self).BANK + self.FINE_BANK
 
     def reach_parts(self, own_query: bool = True) -> List:
         """Eq. (28)'s refinements, in the order they act (see vmc_torch.learners.reach); restarts
@@ -133,7 +150,9 @@ class RedundantSOM(SubclusterSOM):
     def state_shapes(self):
         S, L, n = self.n_seeds, self.lattice.size, self.n_joints
         return {**super().state_shapes(), "v": (S, L, None, 4), "R": (S, L, None, 4, 4),
-                "Q": (S, L, None, n, 4), "pairs": (S, L, None)}
+                "Q": (S, L, None, n, 4), "pairs": (S, L, None),
+                **({"Af": (S, L, None, n, 4), "Rf": (S, L, None, 4, 4), "Qf": (S, L, None, n, 4)}
+                   if self.fine_jacobian else {})}
 
     def load_state_dict(self, state) -> None:
         if "moves" in state and "pairs" not in state:  # checkpoints from before the rename
@@ -145,6 +164,8 @@ class RedundantSOM(SubclusterSOM):
         S, L, C, n = self.n_seeds, self.lattice.size, self.capacity, self.n_joints
         z = lambda *shape: torch.zeros(S, L, C, *shape, device=self.device, dtype=self.dtype)
         self.state.update(v=z(4), R=self._ridge_eye(S, L, C), Q=z(n, 4), pairs=z())
+        if self.fine_jacobian:
+            self.state.update(Af=z(n, 4), Rf=self._ridge_eye(S, L, C), Qf=z(n, 4))
 
     def _ridge_eye(self, *lead) -> torch.Tensor:
         return self.ridge * torch.eye(4, device=self.device, dtype=self.dtype).expand(*lead, 4, 4).clone()
@@ -154,6 +175,8 @@ class RedundantSOM(SubclusterSOM):
         super().grow(capacity)
         if self.capacity > old:  # a padded slot's R is the ridge, so it stays invertible
             self.state["R"][:, :, old:] = self._ridge_eye(1, 1, 1)
+            if self.fine_jacobian:
+                self.state["Rf"][:, :, old:] = self._ridge_eye(1, 1, 1)
 
     def draw_streams(self, n: int, generator: torch.Generator) -> Dict[str, torch.Tensor]:
         """The exploration perturbations of the training fine moves, [n, 6] (normalised)."""
@@ -170,6 +193,10 @@ class RedundantSOM(SubclusterSOM):
         bank["R"] = torch.where(m.unsqueeze(-1), R0, bank["R"])
         bank["Q"] = torch.where(m.unsqueeze(-1), bank["A"] @ R0, bank["Q"])  # so Q R^-1 = A at creation
         bank["pairs"] = torch.where(new, torch.zeros_like(bank["pairs"]), bank["pairs"])
+        if self.fine_jacobian:  # A_f starts as A
+            bank["Af"] = torch.where(m.unsqueeze(-1), bank["A"], bank["Af"])
+            bank["Rf"] = torch.where(m.unsqueeze(-1), R0, bank["Rf"])
+            bank["Qf"] = torch.where(m.unsqueeze(-1), bank["A"] @ R0, bank["Qf"])
 
     def after_clustering(self, bank, h_sub, live, plant: UnitPlant):
         """Re-observe every centre Eq. (22) moved: one robot move each (-> moves [S])."""
@@ -194,20 +221,26 @@ class RedundantSOM(SubclusterSOM):
             return
         # the displacement pairs of this step's moves: coarse (from the anchor) and fine
         pairs = [(theta1 - theta0, v1 - v0)]
-        if self.anchor:
+        if self.fine_jacobian:
+            self._rls(bank, live, "Af", "Rf", "Qf", pairs, self.forget_fine or self.forget)
+        if self.anchor and self.coarse_pairs:
             pairs.append((theta0 - bank["theta"], v0 - bank["v"]))
-        lam = self.forget ** len(pairs)
+        self._rls(bank, live, "A", "R", "Q", pairs, self.forget)
+        bank["pairs"] = bank["pairs"] + live * len(pairs)
+
+    def _rls(self, bank, live, kA, kR, kQ, pairs, forget: float) -> None:
+        """One forgetting step of least squares A = Q R^-1 over the displacement pairs [(dtheta, dv)]."""
+        lam = forget ** len(pairs)
         m = live[..., None, None]
-        R, Q = bank["R"], bank["Q"]
+        R, Q = bank[kR], bank[kQ]
         R_new, Q_new = lam * R + (1 - lam) * self._ridge_eye(), lam * Q  # the ridge decays back in: R stays invertible
         for dtheta, dv in pairs:
             R_new = R_new + dv.unsqueeze(-1) * dv.unsqueeze(-2)
             Q_new = Q_new + dtheta.unsqueeze(-1) * dv.unsqueeze(-2)
-        bank["R"] = torch.where(m, R_new, R)
-        bank["Q"] = torch.where(m, Q_new, Q)
-        A_new = torch.linalg.solve(bank["R"], bank["Q"].transpose(-1, -2)).transpose(-1, -2)  # Q R^-1, R symmetric
-        bank["A"] = torch.where(live[..., None, None], A_new, bank["A"])
-        bank["pairs"] = bank["pairs"] + live * len(pairs)
+        bank[kR] = torch.where(m, R_new, R)
+        bank[kQ] = torch.where(m, Q_new, Q)
+        A_new = torch.linalg.solve(bank[kR], bank[kQ].transpose(-1, -2)).transpose(-1, -2)  # Q R^-1, R symmetric
+        bank[kA] = torch.where(m, A_new, bank[kA])
 
     # ------------------------------------------------------------------ online learning
     @torch.no_grad()
@@ -260,4 +293,59 @@ class RedundantSOM(SubclusterSOM):
             mask = torch.where(inside.any(-1, keepdim=True), inside, mask)
             offset = free_step(c.theta_centre, offset)
             theta0 = c.theta_centre + offset * step_into_limits(c.theta_centre, offset).unsqueeze(-1)
-        return Candidates(c.theta_centre, theta0, c.A, mask, c.cond, c.theta_current), mu
+        A_fine = self.state["Af"][idx, mu] if self.fine_jacobian else c.A  # the map of the fine steps
+        return Candidates(c.theta_centre, theta0, A_fine, mask, c.cond, c.theta_current), mu
+
+    def query(self, u: torch.Tensor, criterion="la", theta_current=None):
+        """Eq. (27), with branch_anchor > 0 moved to the nearest anchor of the chosen branch (see
+        `branch_nearest`)."""
+        theta0, A = super().query(u, criterion, theta_current)
+        if self.branch_anchor > 0 and self.anchor:
+            theta0, A = self.branch_nearest(u, theta0, A)
+        return theta0, A
+
+    def branch_nearest(self, u: torch.Tensor, theta_ref: torch.Tensor, A_ref: torch.Tensor, chunk: int = 256):
+        """The criterion chose a branch (its coarse output theta_ref [S, T, 6]); the same branch is
+        held by sub-clusters of the winner's lattice neighbours too, whose anchors v^k may lie
+        nearer the target.  Among the branch_pool live (trained) sub-clusters of the winner and its
+        26 neighbours whose anchors are nearest u, those whose coarse output Eq. (23) lies within
+        branch_anchor of theta_ref (normalised joint space) are the branch; the coarse move and A
+        come from the one whose anchor is nearest u (theta_ref's own when none is nearer).
+        -> (theta0 [S, T, 6], A [S, T, 6, 4] for the fine steps)."""
+        outs = [self._branch_nearest(u[:, a:a + chunk], theta_ref[:, a:a + chunk], A_ref[:, a:a + chunk])
+                for a in range(0, u.shape[1], chunk)]
+        return torch.cat([o[0] for o in outs], 1), torch.cat([o[1] for o in outs], 1)
+
+    def _branch_nearest(self, u, theta_ref, A_ref):
+        nbr, nbr_ok = self._neighbours(1)
+        mu = self.winner_live(u)  # [S, T]
+        S, T = mu.shape
+        gam = nbr[mu]  # [S, T, M]
+        idx = self.seeds.view(-1, 1, 1)
+        count = self.state["count"][idx, gam]  # [S, T, M]
+        live = (torch.arange(self.capacity, device=self.device) < count.unsqueeze(-1)) & nbr_ok[mu].unsqueeze(-1)
+        if self.min_moves > 0:
+            live = live & (self.state["pairs"][idx, gam] >= self.min_moves)
+        flat = lambda x: x.reshape(S, T, -1, *x.shape[4:])  # [S, T, M, C, ...] -> [S, T, M*C, ...]
+        d = (u[:, :, None, None] - self.state["v"][idx, gam]).norm(dim=-1).masked_fill(~live, float("inf"))
+        k = min(self.branch_pool, d.shape[2] * d.shape[3])
+        dk, pick = flat(d).topk(k, dim=-1, largest=False)  # [S, T, k]
+        ncap = self.capacity
+        g, j = torch.gather(gam, 2, pick // ncap), pick % ncap  # neuron and slot of each
+        idx2 = self.seeds.view(-1, 1, 1)
+        th, A, v = self.state["theta"][idx2, g, j], self.state["A"][idx2, g, j], self.state["v"][idx2, g, j]
+        offset = _mv(A, u.unsqueeze(2) - v)
+        if self.limit_aware:
+            offset = free_step(th, offset)
+            offset = offset * step_into_limits(th, offset).unsqueeze(-1)
+        theta0 = th + offset  # [S, T, k, 6]
+        same = torch.isfinite(dk) & ((theta0 - theta_ref.unsqueeze(2)).norm(dim=-1) <= self.branch_anchor)
+        if self.limit_aware:
+            same = same & (theta0.abs() <= 1).all(-1)
+        best = torch.where(same, dk, torch.full_like(dk, float("inf"))).argmin(-1)  # [S, T]: pool sorted by distance
+        found = same.any(-1)
+        theta_b = torch.gather(theta0, 2, best[..., None, None].expand(S, T, 1, theta0.shape[-1])).squeeze(2)
+        jb, gb = j.gather(2, best.unsqueeze(-1)).squeeze(-1), g.gather(2, best.unsqueeze(-1)).squeeze(-1)
+        A_b = self.state["Af" if self.fine_jacobian else "A"][self.seeds.view(-1, 1), gb, jb]
+        return (torch.where(found.unsqueeze(-1), theta_b, theta_ref),
+                torch.where(found[..., None, None], A_b, A_ref))
