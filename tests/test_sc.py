@@ -776,3 +776,33 @@ def test_branch_anchor_moves_to_the_nearest_anchor_of_the_same_branch():
     torch.testing.assert_close(theta0[0, 0], torch.full((6,), 0.15, dtype=F64))
     theta_off, _ = lr.with_options(branch_anchor=0.0).query(u, "ma", None)
     torch.testing.assert_close(theta_off[0, 0], torch.full((6,), 0.1, dtype=F64))
+
+
+def test_track_error_running_mean_and_max_error_ratio_mask():
+    """track_error r: err = ||v0 - u_t|| at a sub-cluster's first learning step, then
+    err <- err + r (||v0 - u_t|| - err); max_error_ratio keeps err <= ratio x the best."""
+    lr = RedundantSOM(1, 10, lattice=[2, 2, 2], **SCHED, capacity=2, dtype=F64,
+                      **{**BARE, "track_error": 0.25, "max_error_ratio": 2.0, "min_moves": 0})
+    g = torch.Generator().manual_seed(5)
+    bank = _hand_bank(lr, g)
+    bank["err"] = torch.zeros(1, 2, dtype=F64)
+    live = torch.tensor([[True, True]])
+    lr0 = lr.schedules.values(torch.tensor(0.0, dtype=F64))
+    u = torch.zeros(1, 4, dtype=F64)
+    lr._u_step = u
+    v0 = torch.tensor([[[0.3, 0.4, 0, 0], [0.0, 0.1, 0, 0]]], dtype=F64)  # errors 0.5, 0.1
+    th0 = bank["theta"] + 0.01
+    lr.learn_jacobians(bank, live, th0, v0, th0 + 0.01, v0 + 0.01, lr0)
+    torch.testing.assert_close(bank["err"], torch.tensor([[0.5, 0.1]], dtype=F64))
+    lr.learn_jacobians(bank, live, th0, torch.zeros_like(v0), th0 + 0.01, v0 + 0.01, lr0)  # errors 0, 0
+    torch.testing.assert_close(bank["err"], torch.tensor([[0.375, 0.075]], dtype=F64))
+    # the mask: neuron 0 with these two sub-clusters; 0.375 > 2 x 0.075, so only slot 1 competes
+    lr.init_state([torch.Generator().manual_seed(0)])
+    lr.state["w"][0] = 5.0
+    lr.state["w"][0, 0] = 0.0
+    lr.state["count"][0, 0] = 2
+    lr.state["err"][0, 0] = bank["err"][0]
+    c, _ = lr.candidates(torch.zeros(1, 1, 4, dtype=F64), None)
+    assert c.mask[0, 0].tolist() == [False, True]
+    c, _ = lr.with_options(max_error_ratio=6.0).candidates(torch.zeros(1, 1, 4, dtype=F64), None)
+    assert c.mask[0, 0].tolist() == [True, True]

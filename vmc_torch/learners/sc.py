@@ -66,6 +66,7 @@ class SCOptions(SubclusterOptions):
     coarse_pairs: bool = True  # RLS: A also learns from the coarse pair (anchor -> landing), not only the fine one
     fine_jacobian: bool = False  # a second RLS Jacobian A_f per sub-cluster from the fine pairs only, for the fine steps
     forget_fine: float = 0.0  # ... its forgetting factor (0: forget)
+    track_error: float = 0.0  # rate of each sub-cluster's running mean coarse image error on training targets (0: off)
     online_anchor_eta: float = 0.5  # online learning: anchors learn the plant's bias from coarse errors (0: off)
     online_anchor_sigma: float = 1.5  # ... over the lattice neighbours, exp(-d^2 / sigma^2)
     min_moves: int = field(default=50, metadata=TEST_TIME)  # A trained on fewer displacement pairs does not compete
@@ -73,6 +74,7 @@ class SCOptions(SubclusterOptions):
     max_cond_ratio: float = field(default=2.0, metadata=TEST_TIME)  # only cond(A) <= ratio x the neuron's best competes (0: off)
     branch_anchor: float = field(default=0.0, metadata=TEST_TIME)  # coarse move from the nearest anchor of the chosen branch among the winner's lattice neighbours (joint tolerance; 0: off)
     branch_pool: int = field(default=64, metadata=TEST_TIME)  # ... among this many anchors nearest the target
+    max_error_ratio: float = field(default=0.0, metadata=TEST_TIME)  # with track_error: only err <= ratio x the neuron's best compete (0: off)
     limit_aware: bool = field(default=True, metadata=TEST_TIME)  # keep every output inside the limits
     backtracks: int = field(default=3, metadata=TEST_TIME)  # halvings of a fine step that made the error worse
     broyden: bool = field(default=True, metadata=TEST_TIME)  # each reach refines its own A (secant)
@@ -108,6 +110,9 @@ class SCOptions(SubclusterOptions):
         if self.restarts < 0 or not 0 < self.stall_ratio <= 1 or not self.stall_px >= 0:
             raise ConfigError(f"model.restarts must be >= 0, model.stall_ratio in (0, 1] and model.stall_px >= 0, "
                               f"got {self.restarts}, {self.stall_ratio}, {self.stall_px}")
+        if not 0 <= self.track_error <= 1 or self.max_error_ratio < 0 or (0 < self.max_error_ratio < 1):
+            raise ConfigError(f"model.track_error must be in [0, 1] and model.max_error_ratio 0 or >= 1, "
+                              f"got {self.track_error}, {self.max_error_ratio}")
         if self.branch_anchor < 0 or self.branch_pool < 1:
             raise ConfigError(f"model.branch_anchor must be >= 0 and model.branch_pool >= 1, got {self.branch_anchor}, {self.branch_pool}")
         if self.probe < 0 or not 0 < self.probe_step <= 0.5:
@@ -127,6 +132,8 @@ class RedundantSOM(SubclusterSOM):
         super().__init__(*args, **kwargs)
         if self.fine_jacobian:
             self.BANK = type(self).BANK + self.FINE_BANK
+        if self.track_error > 0:
+            self.BANK = self.BANK + ("err",)
 
     def reach_parts(self, own_query: bool = True) -> List:
         """Eq. (28)'s refinements, in the order they act (see vmc_torch.learners.reach); restarts
@@ -152,7 +159,8 @@ class RedundantSOM(SubclusterSOM):
         return {**super().state_shapes(), "v": (S, L, None, 4), "R": (S, L, None, 4, 4),
                 "Q": (S, L, None, n, 4), "pairs": (S, L, None),
                 **({"Af": (S, L, None, n, 4), "Rf": (S, L, None, 4, 4), "Qf": (S, L, None, n, 4)}
-                   if self.fine_jacobian else {})}
+                   if self.fine_jacobian else {}),
+                **({"err": (S, L, None)} if self.track_error > 0 else {})}
 
     def load_state_dict(self, state) -> None:
         if "moves" in state and "pairs" not in state:  # checkpoints from before the rename
@@ -166,6 +174,8 @@ class RedundantSOM(SubclusterSOM):
         self.state.update(v=z(4), R=self._ridge_eye(S, L, C), Q=z(n, 4), pairs=z())
         if self.fine_jacobian:
             self.state.update(Af=z(n, 4), Rf=self._ridge_eye(S, L, C), Qf=z(n, 4))
+        if self.track_error > 0:
+            self.state.update(err=z())
 
     def _ridge_eye(self, *lead) -> torch.Tensor:
         return self.ridge * torch.eye(4, device=self.device, dtype=self.dtype).expand(*lead, 4, 4).clone()
@@ -186,6 +196,7 @@ class RedundantSOM(SubclusterSOM):
     # ------------------------------------------------------------------ training hooks
     def new_subclusters(self, bank, new, mu, beta, N, u_t, theta_t) -> None:
         super().new_subclusters(bank, new, mu, beta, N, u_t, theta_t)
+        self._u_step = u_t  # track_error: this step's target, for learn_jacobians
         S, C = new.shape
         m = new.unsqueeze(-1)
         bank["v"] = torch.where(m, u_t.unsqueeze(1), bank["v"])  # the anchor: where theta_t was seen
@@ -221,6 +232,10 @@ class RedundantSOM(SubclusterSOM):
             return
         # the displacement pairs of this step's moves: coarse (from the anchor) and fine
         pairs = [(theta1 - theta0, v1 - v0)]
+        if self.track_error > 0:  # running mean of the coarse move's image error; its first value at once
+            e = (v0 - self._u_step.unsqueeze(1)).norm(dim=-1)
+            upd = torch.where(bank["pairs"] > 0, torch.lerp(bank["err"], e, self.track_error), e)
+            bank["err"] = torch.where(live, upd, bank["err"])
         if self.fine_jacobian:
             self._rls(bank, live, "Af", "Rf", "Qf", pairs, self.forget_fine or self.forget)
         if self.anchor and self.coarse_pairs:
@@ -284,6 +299,10 @@ class RedundantSOM(SubclusterSOM):
         if self.max_cond_ratio > 0:  # only well-conditioned Jacobians compete: cond <= ratio x the best
             best = torch.where(mask, c.cond, torch.full_like(c.cond, float("inf"))).amin(-1, keepdim=True)
             mask = mask & (c.cond <= self.max_cond_ratio * best)
+        if self.max_error_ratio > 0 and self.track_error > 0:  # only sub-clusters that landed well in training
+            err = self.state["err"][idx, mu]
+            best = torch.where(mask, err, torch.full_like(err, float("inf"))).amin(-1, keepdim=True)
+            mask = mask & (err <= self.max_error_ratio * best)
         offset = c.theta0 - c.theta_centre
         if self.anchor:  # Eq. (23) around the anchor v^j instead of w_mu
             offset = _mv(c.A, u.unsqueeze(-2) - v_anchor)
