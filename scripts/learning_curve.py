@@ -26,7 +26,7 @@ def collect(out: Path):
 
 def table(rows) -> str:
     lines = ["| model | n_train | " + " | ".join(f"{c.upper()} mean / median / p99 mm" for c in CRITS)
-             + " | limit violations | robot moves / sample | train s |", "|" + "---|" * 7]
+             + " | limit violations | robot moves / sample | train s |", "|" + "---|" * 8]
     for x in rows:
         cells = [f"{x[c]['mean']:.2f} / {x[c]['median']:.2f} / {x[c]['p99']:.1f}" for c in CRITS]
         lines.append(f"| {x['model']} | {x['n']:,} | " + " | ".join(cells)
