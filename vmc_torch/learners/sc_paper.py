@@ -156,7 +156,7 @@ class SubclusterSOM(Learner):
         theta1, _ = plant.command(theta0 + _mv(A, u_t.unsqueeze(1) - v0) + self.fine_excitation(streams))
         v1, x1 = plant.observe(theta1)
         # step 7: the Jacobians
-        self.learn_jacobians(bank, live, theta0, v0, theta1, v1, lr)
+        self.learn_jacobians(bank, live, u_t, theta0, v0, theta1, v1, lr)
         # write the winner's bank back (one neuron per seed)
         for k in self.BANK:
             self.state[k][self.seeds, mu, :W] = bank[k]
@@ -190,7 +190,7 @@ class SubclusterSOM(Learner):
         """Added to the training fine move of Eq. (24); §4.2: nothing."""
         return 0.0
 
-    def learn_jacobians(self, bank, live, theta0, v0, theta1, v1, lr) -> None:
+    def learn_jacobians(self, bank, live, u_t, theta0, v0, theta1, v1, lr) -> None:
         """Eqs. (25)-(26) from the fine move of every live sub-cluster, guarded where ||dv||^2 is tiny."""
         bank["A"] = broyden_update(bank["A"], theta1 - theta0, v1 - v0, rate=lr["eta_a"] * live)
 
