@@ -71,6 +71,15 @@ def test_coarse_ik_reaches_and_fine_steps_keep_it(setup, criterion):
         assert float(r.theta[0].norm(dim=-1).mean()) < float(la.theta[0].norm(dim=-1).mean())
 
 
+def test_copies_keep_the_model(setup):
+    """with_options / replicate (sim2real, tracking) carry the plant model along."""
+    plant, run, t = setup
+    u = plant.normaliser.u_to_unit(t["u"][:3])[None]
+    a = run.learner.with_options(damping=0.02).query(u, "la", None)[0]
+    b = run.learner.replicate(2).query(u.expand(2, -1, -1), "la", None)[0]
+    assert a.shape == (1, 3, 6) and b.shape == (2, 3, 6) and torch.allclose(b[0], b[1])
+
+
 def test_bad_options_and_criteria_are_one_line():
     with pytest.raises(ConfigError, match="model.damping must be > 0"):
         build_learner("ibvs", 1, 10, damping=0.0)

@@ -157,6 +157,8 @@ class Learner:
         other = type(self)(self.n_seeds, self.n_train, self.n_joints, self.device, self.dtype,
                            **{**asdict(self.options), **changes})
         other.load_state_dict(self.state)
+        if self.model_based:
+            other.set_model(self.model)
         return other
 
     # ------------------------------------------------------------------ state
