@@ -40,46 +40,6 @@ def write_trajectory(path: Path, points, errors, theta, plant, seeds) -> None:
                              + [f"{v:.6f}" for v in reached[s, p].tolist()] + [f"{v:.6f}" for v in theta[s, p].tolist()])
 
 
-def run_trajectory(cfg, learner, uplant, plant, train_cfg, meta, criteria, run_dir: Path):
-    """A trajectory task (line, ellipse, csv; task.laps times) with every criterion and seed in one
-    pass (vmc_torch.tracking): -> (report {criterion: block}, extra results.json keys).  Writes
-    trajectory_<task>_<criterion>.csv and, with cfg.figures, figures/."""
-    from dataclasses import asdict
-
-    from .tracking import TrackOptions, is_closed, track_path, trajectory_report, triangulate
-
-    name = cfg.task.name
-    targets = TRAJECTORIES[name](cfg, plant).to(device=plant.device)
-    if name == "csv" and cfg.task.space == "image":
-        u_one = targets.to(plant.dtype)
-        x_one = triangulate(plant, u_one).to(plant.dtype)  # for the Cartesian error and the CSV
-    else:
-        x_one = targets.to(plant.dtype)
-        u_one = plant.project(x_one)
-    closed = name == "ellipse" or (name == "csv" and is_closed(x_one))
-    laps = int(cfg.task.laps)
-    t = {k: v for k, v in OmegaConf.to_container(cfg.tracking).items() if v is not None}
-    t["mode"] = t.get("mode") or ("track" if train_cfg.model.name == "sc" else "reach")
-    opts = TrackOptions(neighbourhood=bool(cfg.neighbourhood), sigma=float(cfg.sigma), **t)
-    out = track_path(learner, uplant, u_one.repeat(laps, 1), x_one.repeat(laps, 1), criteria, cfg.fine_steps,
-                     cfg.online, opts, closed=closed)
-    report = {}
-    points = x_one.repeat(laps, 1).cpu()
-    for c, (errors, theta, extra) in out.items():
-        report[c] = trajectory_report(errors, theta, extra, cfg.report_step, x_one.cpu(), laps, closed)
-        write_trajectory(run_dir / f"trajectory_{name}_{c}.csv", points, errors, theta.cpu(), plant, meta["seeds"])
-    if cfg.figures:
-        from . import figures
-
-        fig_dir = run_dir / "figures"
-        fig_dir.mkdir(exist_ok=True)
-        thetas = {c: th.cpu() for c, (_, th, _) in out.items()}
-        reached = {c: plant.position(th.to(plant.device)).cpu() for c, th in thetas.items()}
-        figures.save(figures.trajectory_3d(points, reached), fig_dir / f"trajectory_{name}_3d.png")
-        figures.save(figures.joint_angles(thetas, plant.lower.cpu(), plant.upper.cpu()), fig_dir / f"trajectory_{name}_joints.png")
-    return report, {"tracking": asdict(opts), "laps": laps, "closed": closed}
-
-
 def run_trajectory(cfg, learner, uplant, plant, meta, criteria, run_dir: Path):
     """A trajectory task (line, ellipse, csv; task.laps times) with every criterion and seed in one
     pass (vmc_torch.tracking): -> (report {criterion: block}, extra results.json keys).  Writes

@@ -6,6 +6,7 @@ Eqs. (9)-(15). Every quantity is in the normalised units of §5.1.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional
 
@@ -39,9 +40,15 @@ class KSOMOptions(SOMOptions):
     limiter: bool = True
     theta_init: str = "centre"  # Eqs. (5), (7): initial theta_gamma at the range centre | uniform U(-1, 1)
     theta_limit: bool = True  # Eq. (14): theta_gamma clamped to the joint limits after each update
+    # Eq. (15) with weight decay (regularised least squares): Eq. (12) corrects A only along the
+    # move just seen, so the part of A that moves the joints without moving the hand (the arm's
+    # self-motion, from the random initial A) is never corrected; a decay shrinks it (0: off)
+    a_decay: float = 0.0
 
     def check(self) -> None:
         super().check()
+        if not (math.isfinite(self.a_decay) and 0 <= self.a_decay < 1):
+            raise ConfigError(f"model.a_decay must be in [0, 1), got {self.a_decay}")
         if self.theta_init not in THETA_INITS:
             raise ConfigError(f"model.theta_init {self.theta_init!r} not supported. Available: {', '.join(THETA_INITS)}")
 
@@ -155,6 +162,8 @@ class KSOM(Learner):
         self._add("w", index, lr["eta_w"] * h.unsqueeze(-1), u_t.unsqueeze(1) - w)
         self._add("theta", index, lr["eta_t"] * hs, e_theta.unsqueeze(1))
         self._add("A", index, (lr["eta_a"] * hs * gain.view(-1, 1, 1)).unsqueeze(-1), outer)
+        if self.a_decay > 0:  # Eq. (15) regularised: A_gamma -= eta_a (h_gamma / s) a_decay A_gamma (old A)
+            self._add("A", index, (-self.a_decay * lr["eta_a"] * hs).unsqueeze(-1), A)
         if self.theta_limit:
             # Eq. (14) with a hard limiter: theta_gamma stays inside the joint limits (§3: the SOM
             # leaves them "unless explicitly constrained using a hard-limiter"); a theta_gamma
