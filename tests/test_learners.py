@@ -80,9 +80,10 @@ class NpPlant:
         return v.numpy().copy()
 
 
-def ksom_reference(w, theta, A, u_train, sides, sched, t_max, plant: NpPlant, theta_limit=True):
+def ksom_reference(w, theta, A, u_train, sides, sched, t_max, plant: NpPlant, theta_limit=True, a_decay=0.0):
     """§3, Eqs. (6)-(16), one sample and one neuron at a time; all updates from the old parameters.
-    theta_limit: Eq. (14) followed by a hard limiter, theta_gamma clipped to [-1, 1]."""
+    theta_limit: Eq. (14) followed by a hard limiter, theta_gamma clipped to [-1, 1]; a_decay:
+    Eq. (15) with weight decay, A_gamma -= eta_a (h_gamma / s) a_decay A_gamma."""
     w, theta, A = w.copy(), theta.copy(), A.copy()
     coords = _coords(sides)
     L = w.shape[0]
@@ -119,7 +120,7 @@ def ksom_reference(w, theta, A, u_train, sides, sched, t_max, plant: NpPlant, th
             new_theta[g] = theta[g] + eta_t * d_theta  # Eq. (14)
             if theta_limit:
                 new_theta[g] = np.clip(new_theta[g], -1.0, 1.0)
-            new_A[g] = A[g] + eta_a * d_A  # Eq. (15)
+            new_A[g] = A[g] + eta_a * d_A - eta_a * a_decay * h[g] / s * A[g]  # Eq. (15)
         w, theta, A = new_w, new_theta, new_A
     return w, theta, A
 
@@ -183,21 +184,21 @@ def _maxdiff(a, b):
 
 
 # ------------------------------------------------------------------------------------ 1. KSOM
-@pytest.mark.parametrize("limiter,theta_init,theta_limit", [(True, "centre", True), (False, "centre", True),
-                                                           (True, "uniform", False), (False, "uniform", False)])
-def test_ksom_matches_per_neuron_reference(plant, data40, limiter, theta_init, theta_limit):
+@pytest.mark.parametrize("limiter,theta_init,theta_limit,a_decay", [
+    (True, "centre", True, 0.1), (False, "centre", True, 0.0), (True, "uniform", False, 0.0), (False, "uniform", False, 0.3)])
+def test_ksom_matches_per_neuron_reference(plant, data40, limiter, theta_init, theta_limit, a_decay):
     u, th = data40
     N = u.shape[1]
     sides = (2, 2, 2)
     learner = KSOM(1, N, lattice=list(sides), **SCHED, a_init_scale=0.5, dtype=F64, theta_init=theta_init,
-                   theta_limit=theta_limit)
+                   theta_limit=theta_limit, a_decay=a_decay)
     learner.init_state([torch.Generator().manual_seed(7)])
     init = {k: _np(v[0]).copy() for k, v in learner.state.items()}
     up = UnitPlant(plant, limiter=limiter)
     learner.fit(u, th, up)
     ref_plant = NpPlant(up)
     w, theta, A = ksom_reference(init["w"], init["theta"], init["A"], _np(u[0]), sides, SCHED, N, ref_plant,
-                                 theta_limit=theta_limit)
+                                 theta_limit=theta_limit, a_decay=a_decay)
     assert _maxdiff(_np(learner.state["w"][0]), w) <= TOL
     assert _maxdiff(_np(learner.state["theta"][0]), theta) <= TOL
     assert _maxdiff(_np(learner.state["A"][0]), A) <= TOL
@@ -224,7 +225,7 @@ def test_ksom_window_matches_full_neighbourhood(plant, data40):
     assert sizes[0] == 64 and sizes[-1] == 1 and any(1 < n < 64 for n in sizes), sizes
     for s in range(2):
         w, theta, A = ksom_reference(init["w"][s], init["theta"][s], init["A"][s], _np(u[0]), sides, sched, N, NpPlant(up),
-                                     theta_limit=learner.theta_limit)
+                                     theta_limit=learner.theta_limit, a_decay=learner.a_decay)
         assert _maxdiff(_np(learner.state["w"][s]), w) <= TOL
         assert _maxdiff(_np(learner.state["theta"][s]), theta) <= TOL
         assert _maxdiff(_np(learner.state["A"][s]), A) <= TOL
@@ -252,7 +253,8 @@ def test_ksom_theta_limit_keeps_theta_inside(plant, data40):
     u, th = data40
     out = {}
     for theta_limit in (True, False):
-        lr = KSOM(1, u.shape[1], lattice=[2, 2, 2], **SCHED, a_init_scale=2.0, theta_limit=theta_limit, dtype=F64)
+        lr = KSOM(1, u.shape[1], lattice=[2, 2, 2], **SCHED, a_init_scale=2.0, theta_limit=theta_limit, a_decay=0.0,
+                  dtype=F64)
         lr.init_state([torch.Generator().manual_seed(7)])
         lr.fit(u, th, UnitPlant(plant, limiter=False))
         out[theta_limit] = lr.state["theta"]

@@ -42,8 +42,10 @@ class KSOMOptions(SOMOptions):
     theta_limit: bool = True  # Eq. (14): theta_gamma clamped to the joint limits after each update
     # Eq. (15) with weight decay (regularised least squares): Eq. (12) corrects A only along the
     # move just seen, so the part of A that moves the joints without moving the hand (the arm's
-    # self-motion, from the random initial A) is never corrected; a decay shrinks it (0: off)
-    a_decay: float = 0.0
+    # self-motion, from the random initial A) is never corrected; a decay shrinks it (0: off;
+    # 4 seeds x 50,000: 0 -> 88.6 mm mean / 50.4 median, 0.01 -> 57.5 / 18.8, 0.1 -> 49.1 / 25.4,
+    # 0.3 -> 170.5 / 84.8 after one fine step)
+    a_decay: float = 0.1
 
     def check(self) -> None:
         super().check()
