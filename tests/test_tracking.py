@@ -168,6 +168,8 @@ def test_evaluate_image_space_csv_with_laps(small, tmp_path):
     assert len(rows) == 1 + 2 * 2 * 40
     assert (tmp_path / "figures" / "trajectory_csv_3d.png").is_file()
     assert (tmp_path / "figures" / "trajectory_csv_joints.png").is_file()
+    events = list((tmp_path / "tb").glob("events.out.tfevents.*"))  # the same figures in TensorBoard
+    assert events and max(e.stat().st_size for e in events) > 10_000
 
 
 BAD = [

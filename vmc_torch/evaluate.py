@@ -75,8 +75,15 @@ def run_trajectory(cfg, learner, uplant, plant, meta, criteria, run_dir: Path):
         fig_dir.mkdir(exist_ok=True)
         thetas = {c: th.cpu() for c, (_, th, _) in out.items()}
         reached = {c: plant.position(th.to(plant.device)).cpu() for c, th in thetas.items()}
-        figures.save(figures.trajectory_3d(points, reached), fig_dir / f"trajectory_{name}_3d.png")
-        figures.save(figures.joint_angles(thetas, plant.lower.cpu(), plant.upper.cpu()), fig_dir / f"trajectory_{name}_joints.png")
+        figs = {"3d": figures.trajectory_3d(points, reached),  # Figs. 14a / 16a
+                "joints": figures.joint_angles(thetas, plant.lower.cpu(), plant.upper.cpu())}  # Figs. 14b / 16b
+        from torch.utils.tensorboard import SummaryWriter
+
+        with SummaryWriter(str(run_dir / "tb")) as writer:  # the same figures in TensorBoard
+            for tag, fig in figs.items():
+                writer.add_figure(f"trajectory/{name}/{tag}", fig, close=False)
+        for tag, fig in figs.items():
+            figures.save(fig, fig_dir / f"trajectory_{name}_{tag}.png")
     return report, {"tracking": asdict(opts), "laps": laps, "closed": closed}
 
 
