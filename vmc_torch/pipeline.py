@@ -21,7 +21,7 @@ import torch
 from . import checkpoint
 from .errors import CheckpointError, ConfigError
 from .learners import Learner, UnitPlant, build_learner, get_learner
-from .metrics import concat_targets, criterion_report, reach_errors
+from .metrics import criterion_report
 from .plant import Plant
 from .tasks import isolated_targets, run_isolated
 
@@ -261,29 +261,18 @@ def reports(errors: Mapping[str, Mapping[str, torch.Tensor]], report_step: int) 
 
 def track(learner: Learner, uplant: UnitPlant, points: torch.Tensor, criterion, fine_steps: int, online: bool,
           neighbourhood: bool, sigma: float = 1.0):
-    """Follow the points [P, 3] m in order (§5.3.2-5.3.3): each query starts where the arm was left
-    (lazy arm) — the first from the zero configuration — with optional online learning.
+    """The paper's protocol (§5.3.2-5.3.3) for one criterion: a reach per point [P, 3] m in order,
+    each from where the arm was left (the first from the zero configuration), with optional online
+    learning on a copy of the learner (vmc_torch.tracking.track_path, mode=reach).
     -> (reach_errors dict of [k+1, S, P], final theta [S, P, 6] rad)."""
-    plant, norm = uplant.plant, uplant.norm
-    S = learner.n_seeds
+    from .tracking import TrackOptions, track_path
+
+    plant = uplant.plant
     x = points.to(device=plant.device, dtype=plant.dtype)
-    u_px = plant.project(x)
-    u_all = norm.u_to_unit(u_px)
-    theta_c = norm.theta_to_unit(torch.zeros(S, 1, plant.n_joints, device=plant.device, dtype=plant.dtype))
-    query = None
-    if neighbourhood and hasattr(learner, "query_neighbourhood"):
-        query = lambda uu, crit, tc: learner.query_neighbourhood(uu, crit, tc, sigma=sigma)
-    parts, finals = [], []
-    for p in range(x.shape[0]):  # a trajectory is sequential: each point starts from the last
-        u = u_all[p].expand(S, 1, -1)
-        result = learner.reach(u, uplant, criterion, theta_c, fine_steps, query=query)
-        if online:
-            learner.adapt(u, result, uplant, criterion, theta_c)
-        parts.append(reach_errors(result, x[p:p + 1], u_px[p:p + 1], norm.u_half))
-        theta_c = result.theta[-1]
-        finals.append(theta_c)
-    errors = concat_targets(parts)
-    return errors, norm.theta_from_unit(torch.cat(finals, dim=1))
+    opts = TrackOptions(mode="reach", neighbourhood=neighbourhood, sigma=sigma)
+    errors, theta, _ = next(iter(track_path(learner, uplant, plant.project(x), x, [criterion], fine_steps, online,
+                                            opts).values()))
+    return errors, theta
 
 
 __all__ = ["make_plant", "model_options", "seed_generators", "make_training_data", "Trained", "train",
