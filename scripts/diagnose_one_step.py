@@ -10,7 +10,7 @@ import torch
 from vmc_torch import pipeline
 from vmc_torch.criteria import choose
 from vmc_torch.learners import UnitPlant
-from vmc_torch.learners.reach import position_pinv, probe_jacobian, step_into_limits
+from vmc_torch.learners.reach import position_pinv, probe_jacobian
 from vmc_torch.tasks import isolated_targets
 
 

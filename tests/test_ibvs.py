@@ -11,7 +11,7 @@ import torch
 
 from vmc_torch import pipeline
 from vmc_torch.errors import ConfigError
-from vmc_torch.learners import IBVS, UnitPlant, build_learner
+from vmc_torch.learners import UnitPlant, build_learner
 from vmc_torch.plant import Plant
 from vmc_torch.tasks import isolated_targets
 

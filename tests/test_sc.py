@@ -3,7 +3,6 @@ the image anchors (Eq. 23), the RLS Jacobians with forgetting (Eq. 26), the expl
 (Eq. 24), min_moves / limit_aware candidate selection (§4.4), and the limit-aware, backtracking
 reach loop (Eq. 28).  Fast: float64, tiny lattices, a few hundred steps at most.
 """
-from pathlib import Path
 
 import numpy as np
 import pytest

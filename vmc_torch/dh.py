@@ -12,7 +12,6 @@ position equals Eq. (1) of the paper.
 from __future__ import annotations
 
 import math
-from pathlib import Path
 from typing import Sequence
 
 # Table I: (a_i [m], d_i [m], alpha_i [deg]) for links 1..7; theta_i is the joint variable.

@@ -38,7 +38,6 @@ The learner only commands joint angles and reads pixels: no model Jacobian.
 """
 from __future__ import annotations
 
-import copy
 import math
 from dataclasses import dataclass
 from typing import Dict, List, Optional, Sequence

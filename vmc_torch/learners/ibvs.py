@@ -16,7 +16,7 @@ from typing import Dict, List, Optional
 import torch
 
 from ..errors import ConfigError
-from .base import TEST_TIME, Learner, UnitPlant
+from .base import TEST_TIME, Learner
 from .reach import LimitAware, ReachPart, ReachState, position_pinv
 
 CRITERIA = ("la", "ma", "mc")
