@@ -238,7 +238,7 @@ def test_ksom_theta_starts_at_range_centre():
     b = KSOM(2, 10, lattice=[3, 3, 3], **SCHED, theta_init="uniform", dtype=F64)
     for lr in (a, b):
         lr.init_state([torch.Generator().manual_seed(3), torch.Generator().manual_seed(4)])
-    assert a.theta_init == "centre" and a.theta_limit and a.limiter
+    assert a.theta_init == "centre" and not a.theta_limit and a.limiter and a.a_decay == 0.1
     assert torch.equal(a.state["theta"], torch.zeros(2, 27, 6, dtype=F64))
     assert torch.equal(a.state["w"], b.state["w"]) and torch.equal(a.state["A"], b.state["A"])
     assert float(b.state["theta"].abs().max()) <= 1 and float(b.state["theta"].std()) > 0.4  # U(-1, 1): std 0.577

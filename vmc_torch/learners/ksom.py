@@ -39,7 +39,9 @@ class KSOMOptions(SOMOptions):
     # (Eq. 12 never corrects A's null-space part) to |theta| >> 1 (723 mm)
     limiter: bool = True
     theta_init: str = "centre"  # Eqs. (5), (7): initial theta_gamma at the range centre | uniform U(-1, 1)
-    theta_limit: bool = True  # Eq. (14): theta_gamma clamped to the joint limits after each update
+    # Eq. (14) followed by clamping theta_gamma to the joint limits (off: with the decay below, the
+    # clamp costs accuracy, 4 seeds: 50.1 -> 31.7 mm mean when off; the commands are limited anyway)
+    theta_limit: bool = False
     # Eq. (15) with weight decay (regularised least squares): Eq. (12) corrects A only along the
     # move just seen, so the part of A that moves the joints without moving the hand (the arm's
     # self-motion, from the random initial A) is never corrected; a decay shrinks it (0: off;
