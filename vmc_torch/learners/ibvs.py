@@ -71,6 +71,9 @@ class IBVS(Learner):
         """The plant model (kinematics, rig, limits) it plans with, kept in float64."""
         self.model = plant.to(dtype=torch.float64)
         self.norm = self.model.normaliser
+        g = torch.Generator().manual_seed(0)  # the same starts for every query (host draw, once)
+        self.spread = (1.6 * torch.rand(self.ik_starts - 2, self.n_joints, generator=g, dtype=torch.float64)
+                       - 0.8).to(self.model.device)
 
     def _need_model(self):
         if self.model is None:
@@ -131,9 +134,8 @@ class IBVS(Learner):
     def _spread_starts(self, lead, device) -> torch.Tensor:
         """ik_starts - 2 fixed joint configurations spread over the unit box [K, ..., n] (the same
         for every query: a deterministic generator)."""
-        g = torch.Generator().manual_seed(0)
-        pts = 1.6 * torch.rand(self.ik_starts - 2, self.n_joints, generator=g, dtype=torch.float64) - 0.8
-        return pts.to(device).view(-1, *([1] * len(lead)), self.n_joints).expand(-1, *lead, self.n_joints)
+        pts = self.spread.to(device)  # made once, in set_model
+        return pts.view(-1, *([1] * len(lead)), self.n_joints).expand(-1, *lead, self.n_joints)
 
     # ------------------------------------------------------------------ solving
     def query(self, u: torch.Tensor, criterion="la", theta_current: Optional[torch.Tensor] = None):
