@@ -77,7 +77,19 @@ PATHS = {  # name: (points [P, 3] m, closed)
     "vertical_circle": (closed_again(circle((0.0, 0.55, 0.25), 0.1, 250, "xz")), True),
     "near_edge": (polyline([(-0.25, 0.75, 0.1), (0.25, 0.75, 0.1)], 200), False),
     "revisit": (polyline([(0.0, 0.5, 0.2), (0.15, 0.6, 0.3), (0.0, 0.5, 0.2), (-0.15, 0.6, 0.1)], 80), False),
+    # the arc the hand traces while joint 1 sweeps 60 -> 120 deg with the elbow (joint 4) at 110 deg,
+    # 10 deg from its limit (Table II): a path one of its branches can follow only near that limit
+    "near_elbow_limit": (None, False),
 }
+
+
+def elbow_arc(plant, n=200):
+    """The hand's arc while joint 1 sweeps 60 -> 120 deg, joint 2 at 20 deg, the elbow (joint 4) at
+    110 deg, 10 deg from its limit (Table II), the others at 0: [n, 3] m (float64)."""
+    th = torch.zeros(n, 6, dtype=torch.float64)
+    th[:, 0] = torch.linspace(math.radians(60), math.radians(120), n, dtype=torch.float64)
+    th[:, 1], th[:, 3] = math.radians(20), math.radians(110)
+    return plant.to(dtype=torch.float64).position(th)
 
 
 def test_own_paths_are_continuous_and_accurate(small):
@@ -87,6 +99,7 @@ def test_own_paths_are_continuous_and_accurate(small):
     _, learner, plant = small
     uplant = UnitPlant(plant)
     for name, (pts, closed) in PATHS.items():
+        pts = elbow_arc(plant) if pts is None else pts
         assert bool(plant.rig.visible(pts.float()).all()) and bool(plant.in_box(pts.float()).all()), name
         assert is_closed(pts) == closed, name
         out = track_path(learner, uplant, plant.project(pts.float()), pts, ["la", "ma"], 1, True, TrackOptions(),
