@@ -14,8 +14,7 @@ import torch
 
 from vmc_torch import pipeline
 from vmc_torch.learners import UnitPlant
-from vmc_torch.tracking import (TrackOptions, is_closed, joint_steps, revisits, track_path, trajectory_report,
-                                triangulate)
+from vmc_torch.tracking import TrackOptions, is_closed, joint_steps, revisits, track_path, trajectory_report
 
 SMALL = ["data.n_train=3000", "eval.n_test=200", "eval.chunk=256", "eval.fine_steps=1", "model.lattice=[4,4,4]",
          "log.every=500", "log.figures=false", "log.progress=false", "log.tensorboard=false", "n_seeds=2", "workers=1"]
@@ -156,7 +155,7 @@ def test_triangulate_recovers_world_points():
 
     plant = Plant.default(dtype=torch.float64)
     _, x, u = plant.sample_workspace(50, torch.Generator().manual_seed(0))
-    assert torch.allclose(triangulate(plant, u), x, atol=1e-6)
+    assert torch.allclose(plant.triangulate(u, iters=30), x, atol=1e-6)
 
 
 # ---------------------------------------------------------------- the entry point

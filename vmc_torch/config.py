@@ -136,17 +136,17 @@ def track_schema() -> type:
 TrackConf = track_schema()
 
 
-@dataclass
-class ImperfectConf:
-    """deploy=imperfect: the seeded lab-sized errors of vmc_torch.imperfect.make_true_plant."""
+def imperfect_schema() -> type:
+    """deploy=imperfect: the seeded lab-sized errors of vmc_torch.imperfect.make_true_plant, its
+    DEFAULTS (link_mm, joint_offset_deg, camera_shift_mm, camera_rot_deg, noise_px, round_px),
+    and the seed of their signs."""
+    from .imperfect import DEFAULTS
 
-    link_mm: float = 3.0  # each non-zero D-H offset d_i off by +-link_mm
-    joint_offset_deg: float = 1.0  # each joint's zero off by +-joint_offset_deg
-    camera_shift_mm: float = 5.0  # each camera's tx, ty, tz off by +-camera_shift_mm
-    camera_rot_deg: float = 0.3  # each camera's rx, ry, rz off by +-camera_rot_deg
-    noise_px: float = 0.3  # Gaussian centroid noise
-    round_px: bool = True  # measurements rounded to whole pixels
-    seed: int = 1234  # the signs of the errors
+    return make_dataclass("ImperfectConf", [(k, type(v), field(default=v)) for k, v in DEFAULTS.items()]
+                          + [("seed", int, field(default=1234))])
+
+
+ImperfectConf = imperfect_schema()
 
 
 @dataclass
@@ -250,12 +250,11 @@ def validate_evaluate_app(cfg) -> None:
         raise ConfigError(f"task.space {cfg.task.space!r} not supported. Available: world, image")
     if cfg.deploy not in DEPLOY:
         raise ConfigError(f"deploy {cfg.deploy!r} not supported. Available: {', '.join(DEPLOY)}")
-    import math
+    from .imperfect import DEFAULTS, check_magnitude
 
-    for k in ("link_mm", "joint_offset_deg", "camera_shift_mm", "camera_rot_deg", "noise_px"):
-        v = getattr(cfg.imperfect, k)
-        if not (math.isfinite(v) and v >= 0):
-            raise ConfigError(f"imperfect.{k} must be a finite value >= 0, got {v}")
+    for k, v in DEFAULTS.items():
+        if not isinstance(v, bool):  # the magnitudes (round_px is a switch)
+            check_magnitude(f"imperfect.{k}", getattr(cfg.imperfect, k))
 
 
 register()

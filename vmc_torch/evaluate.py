@@ -46,13 +46,13 @@ def run_trajectory(cfg, learner, uplant, plant, meta, criteria, run_dir: Path):
     trajectory_<task>_<criterion>.csv and, with cfg.figures, figures/."""
     from dataclasses import asdict
 
-    from .tracking import TrackOptions, is_closed, track_path, trajectory_report, triangulate
+    from .tracking import TrackOptions, is_closed, track_path, trajectory_report
 
     name = cfg.task.name
     targets = TRAJECTORIES[name](cfg, plant).to(device=plant.device)
     if name == "csv" and cfg.task.space == "image":
         u_one = targets.to(plant.dtype)
-        x_one = triangulate(plant, u_one).to(plant.dtype)  # for the Cartesian error and the CSV
+        x_one = plant.triangulate(u_one, iters=30).to(plant.dtype)  # for the Cartesian error and the CSV
     else:
         x_one = targets.to(plant.dtype)
         u_one = plant.project(x_one)

@@ -32,7 +32,7 @@ from .errors import ConfigError
 from .plant import Plant, SensorNoise
 from .robot import Robot
 
-__all__ = ["OffsetRobot", "make_true_plant", "calibration_data", "DEFAULTS"]
+__all__ = ["OffsetRobot", "make_true_plant", "calibration_data", "check_magnitude", "DEFAULTS"]
 
 # The defaults of make_true_plant (documented in results/REPORT.md; conf/plant/imperfect.yaml
 # carries only the sensor part, since the plant config schema is box + noise).
@@ -91,7 +91,8 @@ def _signs(n: int, generator: Optional[torch.Generator]) -> list:
     return (2.0 * r.to(torch.float64) - 1.0).tolist()
 
 
-def _check(name: str, v: float) -> float:
+def check_magnitude(name: str, v: float) -> float:
+    """A perturbation magnitude: finite and >= 0 (one ConfigError line naming it)."""
     v = float(v)
     if not (math.isfinite(v) and v >= 0):
         raise ConfigError(f"{name} must be a finite value >= 0, got {v}")
@@ -112,10 +113,10 @@ def make_true_plant(nominal: Plant, *, link_mm: float = 3.0, joint_offset_deg: f
     Signs come from `generator` in a fixed order: links, joints, cameras.
     Returns a Plant with the nominal box, limits and image size; `plant.imperfection` holds the
     drawn perturbations (mm, deg)."""
-    link_mm = _check("link_mm", link_mm)
-    joint_offset_deg = _check("joint_offset_deg", joint_offset_deg)
-    camera_shift_mm = _check("camera_shift_mm", camera_shift_mm)
-    camera_rot_deg = _check("camera_rot_deg", camera_rot_deg)
+    link_mm = check_magnitude("link_mm", link_mm)
+    joint_offset_deg = check_magnitude("joint_offset_deg", joint_offset_deg)
+    camera_shift_mm = check_magnitude("camera_shift_mm", camera_shift_mm)
+    camera_rot_deg = check_magnitude("camera_rot_deg", camera_rot_deg)
     dtype, device = nominal.dtype, nominal.device
     base = nominal.robot.robot if isinstance(nominal.robot, OffsetRobot) else nominal.robot
     info: Dict[str, object] = {"link_mm": link_mm, "joint_offset_deg": joint_offset_deg,

@@ -12,7 +12,7 @@ from __future__ import annotations
 import multiprocessing
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Dict, List, Mapping, Optional, Sequence
 
@@ -20,7 +20,7 @@ import torch
 
 from . import checkpoint
 from .errors import CheckpointError, ConfigError
-from .learners import Learner, UnitPlant, build_learner, get_learner
+from .learners import LEARNERS, Learner, UnitPlant, build_learner, get_learner
 from .metrics import criterion_report
 from .plant import Plant
 from .tasks import isolated_targets, run_isolated
@@ -37,7 +37,7 @@ def model_options(model: Mapping) -> tuple:
     options = dict(model)
     name = options.pop("name", None)
     if name is None:
-        raise ConfigError("model needs a name (sc | sc_paper | ksom)")
+        raise ConfigError(f"model needs a name ({' | '.join(LEARNERS)})")
     return name, options
 
 
@@ -119,7 +119,7 @@ def join_seeds(plant: Plant, model: Mapping, n_train: int, shards: Sequence[Sequ
     grown to the largest capacity first)."""
     name, options = model_options(model)
     parts = []
-    for sh, state in zip(shards, states):  # (a model-based learner has no state: shards of nothing)
+    for sh, state in zip(shards, states):
         lr = build_learner(name, len(sh), n_train, plant.n_joints, plant.device, plant.dtype, **options)
         lr.load_state_dict(state)
         parts.append(lr)
@@ -220,7 +220,7 @@ def load(path, device="cpu", dtype=torch.float32, reach: Optional[Mapping] = Non
         model = dict(config["model"])
         name = model.pop("name")
         cls = get_learner(name)
-        known = {f for f in cls.Options.__dataclass_fields__}
+        known = {f.name for f in fields(cls.Options)}
         options = {k: v for k, v in model.items() if k in known}  # older checkpoints kept every learner's fields
         for key, value in (reach or {}).items():
             if key not in cls.test_time_options():

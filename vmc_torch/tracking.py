@@ -45,7 +45,7 @@ from typing import Dict, List, Optional, Sequence
 import torch
 
 from .criteria import Candidates, Criterion, choose, condition_number, get_criterion
-from .errors import ConfigError, DataError
+from .errors import ConfigError
 from .learners.base import ReachResult, secant_gain
 from .learners.reach import free_step, position_pinv, probe_jacobian, step_into_limits
 from .metrics import concat_targets, criterion_report, reach_errors
@@ -147,14 +147,8 @@ def branch_candidates(learner, u: torch.Tensor):
         anchor = learner.gather_neuron("v", mu)  # [B, T, C, 4]
     else:
         anchor = learner.gather_neuron("w", mu).unsqueeze(-2)
-    offset = _mv(A, u.unsqueeze(-2) - anchor)
-    if getattr(learner, "limit_aware", False):
-        offset = free_step(th, offset)
-        offset = offset * step_into_limits(th, offset).unsqueeze(-1)
-    if getattr(learner, "min_moves", 0) > 0 and "pairs" in learner.state:
-        trained = mask & (learner.gather_neuron("pairs", mu) >= learner.min_moves)
-        mask = torch.where(trained.any(-1, keepdim=True), trained, mask)
-    return th + offset, A, mask, mu
+    offset = learner.limit_scaled(th, _mv(A, u.unsqueeze(-2) - anchor))
+    return th + offset, A, learner.trained_only(mask, mu), mu
 
 
 def _pick(x: torch.Tensor, j: torch.Tensor) -> torch.Tensor:
@@ -475,25 +469,3 @@ def trajectory_report(errors, theta: torch.Tensor, extra: Dict, report_step: int
     r["robot_moves_per_point"] = r.pop("robot_moves_per_query")
     r["coarse_moves_per_point"] = float(extra["coarse"].to(torch.float64).mean())
     return r
-
-
-# ---------------------------------------------------------------------------------------------
-# paths
-# ---------------------------------------------------------------------------------------------
-def check_path(plant, x: torch.Tensor, where: str = "path") -> None:
-    """Refuse targets outside the workspace box or not visible in both images (one line)."""
-    x = x.to(device=plant.box_lo.device, dtype=plant.box_lo.dtype)
-    inside = plant.in_box(x)
-    if not bool(inside.all()):
-        i = int((~inside).nonzero()[0, 0])
-        raise DataError(f"{where}: target {i + 1} {[round(v, 6) for v in x[i].tolist()]} is outside the workspace box "
-                        f"lo={plant.box_lo.tolist()} hi={plant.box_hi.tolist()} m")
-    seen = plant.rig.visible(x)
-    if not bool(seen.all()):
-        i = int((~seen).nonzero()[0, 0])
-        raise DataError(f"{where}: target {i + 1} {[round(v, 6) for v in x[i].tolist()]} is not visible in both cameras")
-
-
-def triangulate(plant, u_px: torch.Tensor, iters: int = 30) -> torch.Tensor:
-    """The world points [P, 3] m seen at u_px [P, 4] px (Plant.triangulate)."""
-    return plant.triangulate(u_px, iters)

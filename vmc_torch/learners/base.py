@@ -140,12 +140,7 @@ class Learner:
     def replicate(self, n: int) -> "Learner":
         """A learner of n x n_seeds networks: this one's state repeated n times along the seed axis
         (block-major: network b = c n_seeds + s is a copy of network s), the same options."""
-        other = type(self)(self.n_seeds * n, self.n_train, self.n_joints, self.device, self.dtype,
-                           **asdict(self.options))
-        other.load_state_dict({k: v.repeat(n, *([1] * (v.dim() - 1))) for k, v in self.state.items()})
-        if self.model_based:
-            other.set_model(self.model)
-        return other
+        return self._copy(self.n_seeds * n, {k: v.repeat(n, *([1] * (v.dim() - 1))) for k, v in self.state.items()})
 
     @classmethod
     def test_time_options(cls) -> List[str]:
@@ -154,9 +149,14 @@ class Learner:
 
     def with_options(self, **changes) -> "Learner":
         """A learner with a copy of this one's state and some options changed."""
-        other = type(self)(self.n_seeds, self.n_train, self.n_joints, self.device, self.dtype,
+        return self._copy(self.n_seeds, self.state, **changes)
+
+    def _copy(self, n_seeds: int, state: Dict[str, torch.Tensor], **changes) -> "Learner":
+        """A learner of this kind with n_seeds networks loaded from `state` (copied), this one's
+        options with `changes`, and (model-based) the same model."""
+        other = type(self)(n_seeds, self.n_train, self.n_joints, self.device, self.dtype,
                            **{**asdict(self.options), **changes})
-        other.load_state_dict(self.state)
+        other.load_state_dict(state)
         if self.model_based:
             other.set_model(self.model)
         return other

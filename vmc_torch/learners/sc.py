@@ -285,13 +285,26 @@ class RedundantSOM(SubclusterSOM):
         super().adapt(u, result, plant, criterion, theta_current)
 
     # ------------------------------------------------------------------ solving
+    def trained_only(self, mask: torch.Tensor, mu: torch.Tensor) -> torch.Tensor:
+        """§4.4: only sub-clusters whose Jacobian has learnt from min_moves displacement pairs
+        compete (all, where none has): mask [S, T, C] of the winners mu [S, T]."""
+        if self.min_moves <= 0:
+            return mask
+        trained = mask & (self.gather_neuron("pairs", mu) >= self.min_moves)
+        return torch.where(trained.any(-1, keepdim=True), trained, mask)
+
+    def limit_scaled(self, theta_centre: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:
+        """limit_aware (§4.4): drop the offset's components that push a joint on its limit outward,
+        then scale it (direction kept) so theta_centre + offset stays inside: [..., 6]."""
+        if not self.limit_aware:
+            return offset
+        offset = free_step(theta_centre, offset)
+        return offset * step_into_limits(theta_centre, offset).unsqueeze(-1)
+
     def candidates(self, u: torch.Tensor, theta_current=None):
         c, mu = super().candidates(u, theta_current)
         idx = self.seeds.view(-1, 1)
-        mask = c.mask
-        if self.min_moves > 0:  # only sub-clusters whose Jacobian has seen enough moves compete
-            trained = mask & (self.state["pairs"][idx, mu] >= self.min_moves)
-            mask = torch.where(trained.any(-1, keepdim=True), trained, mask)
+        mask = self.trained_only(c.mask, mu)
         v_anchor = self.state["v"][idx, mu]  # [S, T, C, 4]
         if self.anchor_radius > 0 and self.anchor:  # the linearisation is good near its anchor only
             d = (u.unsqueeze(-2) - v_anchor).norm(dim=-1)  # [S, T, C]
@@ -311,8 +324,7 @@ class RedundantSOM(SubclusterSOM):
         if self.limit_aware:
             inside = mask & (theta0.abs() <= 1).all(-1)
             mask = torch.where(inside.any(-1, keepdim=True), inside, mask)
-            offset = free_step(c.theta_centre, offset)
-            theta0 = c.theta_centre + offset * step_into_limits(c.theta_centre, offset).unsqueeze(-1)
+            theta0 = c.theta_centre + self.limit_scaled(c.theta_centre, offset)
         A_fine = self.state["Af"][idx, mu] if self.fine_jacobian else c.A  # the map of the fine steps
         return Candidates(c.theta_centre, theta0, A_fine, mask, c.cond, c.theta_current), mu
 

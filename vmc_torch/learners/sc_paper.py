@@ -219,6 +219,14 @@ class SubclusterSOM(Learner):
         cond = self.cond()[self.seeds.view(-1, 1), mu]  # [S, T, C]
         return Candidates(th, theta0, A, mask, cond, theta_current), mu
 
+    def trained_only(self, mask: torch.Tensor, mu: torch.Tensor) -> torch.Tensor:
+        """The live sub-clusters of the winners mu [S, T] that may answer (mask [S, T, C]); §4.2: all."""
+        return mask
+
+    def limit_scaled(self, theta_centre: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:
+        """The coarse offset of Eq. (23) from theta_centre [..., 6] as commanded; §4.2: as it is."""
+        return offset
+
     def query(self, u: torch.Tensor, criterion: Criterion = "la", theta_current: Optional[torch.Tensor] = None):
         """Eq. (27): the chosen sub-cluster beta's coarse output and its A (for Eq. (28))."""
         theta0, A, _ = self.ranked(u, criterion, theta_current, 1)
