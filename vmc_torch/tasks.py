@@ -77,7 +77,7 @@ def csv_points(path: str | Path, plant, space: str = "world") -> torch.Tensor:
     inside = plant.in_box(x.to(plant.box_lo))
     if not bool(inside.all()):
         i = int((~inside).nonzero()[0, 0])
-        lo, hi = plant.box_lo.tolist(), plant.box_hi.tolist()
+        lo, hi = ([round(v, 6) for v in b.tolist()] for b in (plant.box_lo, plant.box_hi))  # not float32 digits
         raise DataError(f"{p}: target {i + 1} {rows[i]} is outside the workspace box lo={lo} hi={hi} m")
     seen = plant.rig.visible(x.to(plant.box_lo))
     if not bool(seen.all()):
