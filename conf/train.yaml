@@ -11,7 +11,7 @@ n_seeds: 1
 seed: 0
 device: cpu
 dtype: float32
-compile: false  # torch.compile the training step (compile_seconds apart in results.json)
+compile: auto  # torch.compile the training step: true | false | auto (runs of >= 20,000 steps; compile_seconds apart)
 
 hydra:
   run:

@@ -89,3 +89,19 @@ def test_step_runner_falls_back_without_a_compiler(monkeypatch, capsys):
     assert not runner.compiled and runner(1) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["compile=true: no C++ compiler (test); training runs the eager step"]
+
+
+def test_compile_auto_compiles_long_runs_only(monkeypatch):
+    """compile=auto: on for runs of AUTO_MIN_STEPS steps where a compiler exists, else off;
+    true/false as given; anything else one line naming the value."""
+    import vmc_torch.learners.compiled as compiled
+    from vmc_torch.errors import ConfigError
+
+    monkeypatch.setattr(compiled, "compile_support", lambda device: None)
+    n = compiled.AUTO_MIN_STEPS
+    assert compiled.resolve_compile("auto", "cpu", n) and not compiled.resolve_compile("auto", "cpu", n - 1)
+    assert compiled.resolve_compile(True, "cpu", 1) and not compiled.resolve_compile("False", "cpu", 10 * n)
+    monkeypatch.setattr(compiled, "compile_support", lambda device: "no C++ compiler (test)")
+    assert not compiled.resolve_compile("auto", "cpu", 10 * n)
+    with pytest.raises(ConfigError, match=r"^compile must be one of true \| false \| auto, got 'maybe'$"):
+        compiled.resolve_compile("maybe", "cpu", n)

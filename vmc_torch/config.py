@@ -110,7 +110,7 @@ class TrainApp:
     device: str = "cpu"
     dtype: str = "float32"
     threads: int = 0  # torch CPU threads; 0 = auto: 1 for up to 2 seeds (small tensors), all cores for more
-    compile: bool = False  # the training step through torch.compile (see vmc_torch.learners.compiled; off: it loses on this CPU, README speed)
+    compile: str = "auto"  # the training step through torch.compile: true | false | auto (on for runs long enough to repay compiling, README speed)
     workers: int = 0  # CPU: processes that each train a shard of the seeds in one pass; 0 = auto (one per core for > 2 seeds)
 
 
@@ -209,6 +209,9 @@ def validate_train_app(cfg) -> None:
     check_positive("workers", cfg.workers, minimum=0)  # 0: auto
     if cfg.seed < 0:
         raise ConfigError(f"seed must be >= 0, got {cfg.seed}")
+    from .learners.compiled import compile_setting
+
+    compile_setting(cfg.compile)  # true | false | auto, one line otherwise
     from .learners import get_learner
     from .learners.base import make_options
 

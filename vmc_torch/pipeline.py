@@ -21,6 +21,7 @@ import torch
 from . import checkpoint
 from .errors import CheckpointError, ConfigError
 from .learners import LEARNERS, Learner, UnitPlant, build_learner, get_learner
+from .learners.compiled import resolve_compile
 from .metrics import criterion_report
 from .plant import Plant
 from .tasks import isolated_targets, run_isolated
@@ -65,21 +66,24 @@ class Trained:
     data_seconds: float
     train_seconds: float
     compile_seconds: float = 0.0
+    compiled: bool = False  # the training step ran compiled (compile requested and the platform could)
 
 
 def train(plant: Plant, model: Mapping, seeds: Sequence[int], n_train: int, *, noise_seed: Optional[int] = None,
           workers: int = 0, log_dir: Optional[Path] = None, log_every: int = 500, progress: bool = False,
-          compile: bool = False, sync_check: bool = False) -> Trained:
+          compile="false", sync_check: bool = False) -> Trained:
     """Train one network per seed on its own data stream of n_train samples.
 
     model: {name, **options} (see each learner's Options); noise_seed: the sensor-noise stream's
     seed (default seeds[0]); workers: processes on a CPU (0 = auto: one per core for more than 2
     seeds, see shard_seeds); log_dir: TensorBoard events into log_dir/tb/seed_<k> (None: none);
-    compile: the training step compiled by torch.compile (vmc_torch.learners.compiled; falls back
-    to the eager step, with a one-line message, where the platform has no compiler); sync_check:
+    compile: true | false | auto (or a bool): the training step compiled by torch.compile
+    (vmc_torch.learners.compiled; auto: for runs long enough to repay it; falls back to the eager
+    step, with a one-line message, where the platform has no compiler); sync_check:
     on CUDA every training step runs under torch.cuda.set_sync_debug_mode("error")."""
     seeds = list(seeds)
     noise_seed = seeds[0] if noise_seed is None else noise_seed
+    compile = resolve_compile(compile, plant.device, n_train)
     name, _ = model_options(model)
     # a model-based learner trains nothing: no processes to shard over
     shards = [seeds] if get_learner(name).model_based else shard_seeds(seeds, workers, plant.device)
@@ -99,7 +103,7 @@ def train(plant: Plant, model: Mapping, seeds: Sequence[int], n_train: int, *, n
     data_seconds = max(p[2] for p in parts)
     compile_seconds = max(p[3] for p in parts)
     return Trained(learner, plant, data_seconds, time.perf_counter() - t0 - data_seconds - compile_seconds,
-                   compile_seconds)
+                   compile_seconds, all(p[4] for p in parts))
 
 
 def shard_seeds(seeds: Sequence[int], workers: int, device) -> List[List[int]]:
@@ -138,14 +142,14 @@ _FORKED: Dict = {}  # what the forked shard workers read (set just before the po
 
 def _train_shard(seeds, progress):
     """A worker process: one shard of the seeds, one torch thread -> (state on the CPU, robot
-    moves per sample, data seconds, compile seconds)."""
+    moves per sample, data seconds, compile seconds, compiled)."""
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)
     a = _FORKED
     out = _train_batch(a["plant"], a["model"], seeds, a["n_train"], a["noise_seed"], a["log_dir"], a["log_every"],
                        progress, a["compile"])
     return ({k: v.cpu() for k, v in out.learner.state_dict().items()}, out.learner.robot_moves_per_sample.cpu(),
-            out.data_seconds, out.compile_seconds)
+            out.data_seconds, out.compile_seconds, out.compiled)
 
 
 def _train_batch(plant, model, seeds, n_train, noise_seed, log_dir, log_every, progress, compile=False,
@@ -187,7 +191,7 @@ def _train_batch(plant, model, seeds, n_train, noise_seed, log_dir, log_every, p
         bar.close()
     if logger is not None:
         logger.close()
-    return Trained(learner, plant, data_seconds, train_seconds, compile_seconds)
+    return Trained(learner, plant, data_seconds, train_seconds, compile_seconds, learner.compiled)
 
 
 # ------------------------------------------------------------------------------------ checkpoints

@@ -52,7 +52,7 @@ def main(cfg) -> None:
                "n_test": ev.n_test, "device": str(device), "dtype": cfg.dtype,
                "plant": checkpoint.plant_fingerprint(plant),
                "train_seconds": run.train_seconds, "data_seconds": run.data_seconds, "eval_seconds": eval_seconds,
-               "compile": bool(cfg.compile), "compile_seconds": run.compile_seconds,
+               "compile": run.compiled, "compile_seconds": run.compile_seconds,
                "mm_per_px": plant.rig.mm_per_px((plant.box_lo + plant.box_hi) / 2),
                # what the learner cost a real robot: plant observations (moves) per training sample
                "robot_moves_per_sample": float(learner.robot_moves_per_sample.mean())}

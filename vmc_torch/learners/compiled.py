@@ -20,6 +20,8 @@ from typing import Callable, Dict, Hashable, Optional
 
 import torch
 
+from ..errors import ConfigError
+
 # Inductor inlines a pointwise value into every consumer until it has been read by more than
 # 30 ops; the plant's forward kinematics chain (every joint reads all of the last joint's output)
 # then grows kernels whose code is exponential in the joints: compiling sc took ~130 s on this
@@ -27,6 +29,27 @@ import torch
 # the same per-step time (measured, scripts/bench_train.py).
 INDUCTOR_OPTIONS = {"realize_opcount_threshold": 4}
 RECOMPILE_LIMIT = 64  # shapes one step may be compiled for in a process (dynamo's default is 8)
+# compile=auto compiles runs of at least this many steps: a cold compile of sc's 4-6 shapes takes
+# ~40 s on this 2-core CPU and saves ~1 ms a step (README speed); shorter runs stay eager
+AUTO_MIN_STEPS = 20_000
+COMPILE_SETTINGS = ("true", "false", "auto")
+
+
+def compile_setting(value) -> str:
+    """The `compile` option as one of true | false | auto (bools and their strings accepted)."""
+    text = str(value).strip().lower()
+    if text not in COMPILE_SETTINGS:
+        raise ConfigError(f"compile must be one of {' | '.join(COMPILE_SETTINGS)}, got {value!r}")
+    return text
+
+
+def resolve_compile(value, device, n_steps: int) -> bool:
+    """Whether to compile a run of n_steps training steps on `device`: compile=true|false as
+    given; auto where inductor can compile for the device and the run has AUTO_MIN_STEPS steps."""
+    setting = compile_setting(value)
+    if setting != "auto":
+        return setting == "true"
+    return n_steps >= AUTO_MIN_STEPS and compile_support(device) is None
 
 
 def compile_support(device) -> Optional[str]:

@@ -158,8 +158,11 @@ class SubclusterSOM(Learner):
         # step 7: the Jacobians
         self.learn_jacobians(bank, live, u_t, theta0, v0, theta1, v1, lr)
         # write the winner's bank back (one neuron per seed)
+        # (advanced indices, no slice: a compiled step then writes these slots in place instead
+        # of copying the whole bank through a slice_scatter)
+        at = (self.seeds.unsqueeze(-1), mu.unsqueeze(-1), slot)
         for k in self.BANK:
-            self.state[k][self.seeds, mu, :W] = bank[k]
+            self.state[k].index_put_(at, bank[k])
         self.state["count"][self.seeds, mu] = N
         self._cond = None
         # the sub-cluster this sample fell into: beta, or the new one
