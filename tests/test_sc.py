@@ -722,6 +722,27 @@ def test_probe_and_restart_rescue_stalled_reaches(plant):
     assert torch.equal(res.robot_moves[0], torch.full((20,), 4.0, dtype=F64))  # a restart is one move
 
 
+def test_probe_budget_probes_the_first_stalled_reaches_only(plant, monkeypatch):
+    """Fixed shapes: one fine step probes at most max(PROBE_MIN, budget x batch) reaches, the
+    stalled ones in batch order; the others take their (useless, A = 0) fine step unprobed."""
+    import vmc_torch.learners.reach as reach_mod
+
+    monkeypatch.setattr(reach_mod, "PROBE_MIN", 8)
+    up = UnitPlant(plant, limiter=True)
+    g = torch.Generator().manual_seed(11)
+    lr = _hand_sc(min_moves=0, limit_aware=True, backtracks=0, broyden=False, stall_px=0.0, probe=1, probe_step=1e-5)
+    lr.state["A"].zero_()
+    lr.state["v"][0, 3, :3] = up.observe(lr.state["theta"][0, 3, :3])[0]
+    lr._cond = None
+    centre = lr.state["theta"][0, 3, 1]
+    u = up.observe(centre + 0.005 * torch.randn(1, 20, 6, generator=g, dtype=F64))[0]  # every reach stalls
+    res = lr.reach(u, up, "ma", None, fine_steps=2)  # 20 targets: K = max(8, ceil(0.125 x 20)) = 8
+    probed = res.robot_moves[0] == 3.0 + 6
+    assert torch.equal(probed, torch.arange(20) < 8)
+    err = _image_err(res, u)[:, 0]
+    assert float((err[2, :8] / err[1, :8]).max()) < 0.05 and torch.equal(err[2, 8:], err[1, 8:])
+
+
 @pytest.mark.parametrize("option,value", [("restarts", -1), ("stall_ratio", 0.0), ("stall_ratio", 1.5),
                                           ("stall_px", -1.0), ("probe", -1), ("probe_step", 0.0)])
 def test_bad_stall_options_raise_config_error(option, value):

@@ -16,6 +16,7 @@ no host sync, no loop over seeds or targets.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Callable, Optional, Sequence
 
@@ -23,6 +24,10 @@ import torch
 
 from ..errors import ConfigError
 from .base import ReachResult, UnitPlant, broyden_update
+
+# reaches one fine step may probe (fixed shapes, see Probe): this share of a batch, and at least
+# PROBE_MIN (all of a small batch: a trajectory's points, a test)
+PROBE_BUDGET, PROBE_MIN = 0.125, 256
 
 
 @dataclass
@@ -154,10 +159,13 @@ class Probe(ReachPart):
     """A stalled reach measures the image Jacobian where the arm is, by one move of `delta` of each
     joint (n robot moves), and goes on with its rank-3 pseudo-inverse over the joints not on a limit,
     keeping its branch; up to `times` per reach, never before the second fine step (none can be
-    stalled yet). Computed for every target (fixed shapes); the arm moves only where it probes."""
+    stalled yet). Fixed shapes: each fine step probes a fixed share `budget` of the batch (at least
+    PROBE_MIN reaches), the stalled ones first (in batch order); a stalled reach past the budget
+    takes its fine step unprobed (on the default network 7 % of reaches stall at the second fine
+    step, < 2 % later)."""
 
-    def __init__(self, times: int, delta: float):
-        self.times, self.delta = int(times), float(delta)
+    def __init__(self, times: int, delta: float, budget: float = PROBE_BUDGET):
+        self.times, self.delta, self.budget = int(times), float(delta), float(budget)
 
     def begin(self, r: ReachState, learner, criterion, theta_current):
         self.probed = torch.zeros(r.u.shape[:-1], device=r.u.device, dtype=torch.long)
@@ -165,11 +173,21 @@ class Probe(ReachPart):
     def before_step(self, r: ReachState) -> None:
         if r.k < 2:
             return
-        probe_now = r.stalled & (self.probed < self.times)
-        J = probe_jacobian(r.plant, r.theta, r.v, self.delta)  # [S, T, 4, 6]
-        free = (r.theta.abs() < 1 - 1e-6).to(J)  # a joint on its limit cannot help
-        r.A = torch.where(probe_now[..., None, None], position_pinv(J * free.unsqueeze(-2)), r.A)
-        r.robot_moves = r.robot_moves + probe_now * r.theta.shape[-1]
+        want = r.stalled & (self.probed < self.times)
+        lead, n = want.shape, r.theta.shape[-1]
+        B = want.numel()
+        K = min(B, max(PROBE_MIN, math.ceil(self.budget * B)))
+        # the first K reaches that want a probe (then any others): a stable sort of ~want, no host sync
+        pick = torch.sort((~want).reshape(B).to(torch.uint8), stable=True).indices[:K]  # [K]
+        probe_now = torch.zeros(B, device=want.device, dtype=torch.bool).index_copy(
+            0, pick, want.reshape(B)[pick]).view(lead)
+        theta = r.theta.reshape(B, n)[pick]
+        J = probe_jacobian(r.plant, theta, r.v.reshape(B, -1)[pick], self.delta)  # [K, 4, n]
+        free = (theta.abs() < 1 - 1e-6).to(J)  # a joint on its limit cannot help
+        A = r.A.reshape(B, *r.A.shape[-2:])
+        A_pick = torch.where(probe_now.reshape(B)[pick, None, None], position_pinv(J * free.unsqueeze(-2)), A[pick])
+        r.A = A.index_copy(0, pick, A_pick).view(r.A.shape)
+        r.robot_moves = r.robot_moves + probe_now * n
         self.probed, r.stalled = self.probed + probe_now, r.stalled & ~probe_now
 
 
@@ -267,15 +285,16 @@ def _take(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
 def free_step(theta: torch.Tensor, step: torch.Tensor, tol: float = 1e-9) -> torch.Tensor:
     """Drop the components of a step that push a joint already on its limit further out, so one
     blocked joint does not freeze the others (then scale with step_into_limits): [..., 6]."""
-    blocked = ((theta >= 1 - tol) & (step > 0)) | ((theta <= -1 + tol) & (step < 0))
-    return torch.where(blocked, torch.zeros_like(step), step)
+    # (theta >= 1 - tol and step > 0) or (theta <= -1 + tol and step < 0), in two ops (exact: sign is +-1 or 0)
+    blocked = theta * step.sign() >= 1 - tol
+    return step.masked_fill(blocked, 0.0)
 
 
 def step_into_limits(theta: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
     """The largest alpha in [0, 1] with theta + alpha step inside [-1, 1] (theta inside): [...].
     Scaling the whole step keeps its direction, unlike a per-joint clamp."""
-    room = torch.where(step > 0, 1 - theta, -1 - theta)  # signed distance to the limit along each joint
-    ratio = torch.where(step.abs() > 1e-12, room / step, torch.ones_like(step))
+    room = torch.copysign(torch.ones_like(step), step) - theta  # signed distance to the limit along each joint
+    ratio = torch.where(step.abs() > 1e-12, room / step, 1.0)  # (a step of 0 never binds, whatever its sign)
     return ratio.clamp(0.0, 1.0).amin(dim=-1)
 
 
