@@ -472,6 +472,23 @@ def _image_err(res, u):
     return (res.v - u).norm(dim=-1)  # [k+1, S, T]
 
 
+def test_compact_drops_empty_slots_and_answers_the_same(plant, trained):
+    """compact(): capacity -> the largest sub-cluster count; every reach (all criteria, fine
+    steps, probes) is bit-identical to the padded banks'."""
+    lr, u = trained
+    up = UnitPlant(plant, limiter=True)
+    padded = lr.with_options()
+    padded.grow(lr.capacity + 20)
+    small = padded.with_options()
+    small.compact()
+    most = int(lr.state["count"].max())
+    assert small.capacity == most < padded.capacity and small.state["theta"].shape[2] == most
+    lazy = torch.zeros(1, 200, 6, dtype=u.dtype)  # the arm's current configuration (LA)
+    for crit in ("la", "ma", "mc"):
+        a, b = padded.reach(u, up, crit, lazy, 3), small.reach(u, up, crit, lazy, 3)
+        assert torch.equal(a.theta, b.theta) and torch.equal(a.v, b.v)
+
+
 def test_reach_limit_aware_stays_inside(plant, trained):
     lr, u = trained
     up = UnitPlant(plant, limiter=True)

@@ -99,6 +99,7 @@ def train(plant: Plant, model: Mapping, seeds: Sequence[int], n_train: int, *, n
     finally:
         _FORKED.clear()
     learner = join_seeds(plant, model, n_train, shards, [p[0] for p in parts])
+    learner.compact()
     learner.robot_moves_per_sample = torch.cat([p[1] for p in parts]).to(plant.device)
     data_seconds = max(p[2] for p in parts)
     compile_seconds = max(p[3] for p in parts)
@@ -187,6 +188,7 @@ def _train_batch(plant, model, seeds, n_train, noise_seed, log_dir, log_every, p
         torch.cuda.synchronize()
     compile_seconds = learner.compile_seconds
     train_seconds = time.perf_counter() - t0 - compile_seconds
+    learner.compact()
     if bar is not None:
         bar.close()
     if logger is not None:
@@ -238,6 +240,7 @@ def load(path, device="cpu", dtype=torch.float32, reach: Optional[Mapping] = Non
         raise CheckpointError(f"checkpoint {str(path)!r} has a config this version cannot read ({err!r})") from None
     checkpoint.check_compatible(meta, fingerprint=checkpoint.plant_fingerprint(plant), path=str(path))
     learner.load_state_dict(tensors)
+    learner.compact()
     if learner.model_based:
         learner.set_model(plant)
     return Loaded(learner, plant, meta, config)

@@ -261,6 +261,10 @@ class Learner:
         self.compile_seconds = step.compile_seconds
         self.compiled = step.compiled
 
+    def compact(self) -> None:
+        """Drop state that training kept as headroom and solving does not need (after training or
+        loading).  Default: nothing."""
+
     def shape_key(self):
         """What a compiled step's graph depends on, besides its inputs: the state's shapes (and a
         learner's windows).  A new key is a (timed) recompile."""

@@ -106,6 +106,18 @@ class SubclusterSOM(Learner):
     def shape_key(self):
         return (super().shape_key(), self.slots)
 
+    def compact(self) -> None:
+        """Drop the bank slots no neuron uses (capacity -> the largest sub-cluster count): solving
+        then works on [S, T, C] candidates with C the live maximum, not the training headroom
+        (identical answers: empty slots never compete).  One host sync; training may grow again."""
+        keep = max(1, int(self.state["count"].max()))
+        if keep >= self.capacity:
+            return
+        for key in self.BANK:
+            self.state[key] = self.state[key][:, :, :keep].contiguous()
+        self.capacity = self.slots = keep
+        self._cond = None
+
     def grow(self, capacity: int) -> None:
         """Pad the banks to `capacity` slots (live sub-clusters are kept as they are)."""
         extra = capacity - self.capacity
