@@ -3,7 +3,7 @@ through the library (vmc_torch.pipeline.train), written as one Markdown table wi
 
     PYTHONPATH=. python scripts/bench_train.py                      # 50,000 samples, 1/20/100 seeds
     PYTHONPATH=. python scripts/bench_train.py --n-train 5000 --seeds 1,20 --learners sc
-    PYTHONPATH=. python scripts/bench_train.py --eval                # + isolated eval, 20 seeds x 20,000 x 3 x 5
+    PYTHONPATH=. python scripts/bench_train.py --eval                # + evaluation: sc, 20 seeds, isolated 20,000 x 3 x 5 and the ellipse
 
 A step trains every seed on one sample: steps/s = n_train / train_seconds, seed-steps/s = S x
 that.  compile_seconds (torch.compile's, cached across runs by inductor's FX graph cache) are
@@ -80,7 +80,7 @@ def main(argv=None) -> None:
                     torch.set_flush_denormal(True)
                     for r in range(args.repeat):
                         out = pipeline.train(plant, {"name": name}, list(range(S)), args.n_train,
-                                             workers=args.workers, compile=comp,
+                                             workers=args.workers, compile="true" if comp else "false",
                                              sync_check=dev.startswith("cuda"))
                         runs.append((out.train_seconds, out.compile_seconds))
                         print(f"{dev} {name} S={S} compile={'on' if comp else 'off'} run {r}: "
@@ -91,17 +91,7 @@ def main(argv=None) -> None:
                                  max(x[1] for x in runs), len(runs)))
     eval_line = ""
     if args.eval:
-        dev = devices[-1]
-        plant = pipeline.make_plant({"urdf": "powercube.urdf", "end_link": "tool"}, _camera(), {}, device=dev)
-        out = pipeline.train(plant, {"name": "sc"}, list(range(20)), args.n_train, workers=args.workers)
-        t0 = time.perf_counter()
-        pipeline.evaluate_isolated(out.learner, plant, args.eval_test, ["la", "ma", "mc"], 5)
-        if dev.startswith("cuda"):
-            torch.cuda.synchronize()
-        ev = time.perf_counter() - t0
-        eval_line = (f"\nIsolated evaluation (pipeline.evaluate_isolated, {dev}): sc, 20 seeds trained on "
-                     f"{args.n_train:,} samples, {args.eval_test:,} targets x 3 criteria x 5 fine steps: "
-                     f"**{ev:.1f} s**\n")
+        eval_line = time_evaluation(devices[-1], args.n_train, args.eval_test, args.workers)
         print(eval_line, file=sys.stderr)
     table = ["| device | learner | n_seeds | compile | train_seconds min | median | steps/s | seed-steps/s | "
              "compile_seconds |", "|---|---|---|---|---|---|---|---|---|"]
@@ -117,6 +107,33 @@ def main(argv=None) -> None:
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(text)
     print(text)
+
+
+def time_evaluation(dev: str, n_train: int, n_test: int, workers: int) -> str:
+    """sc, 20 seeds (compile=auto): isolated evaluation of n_test targets x 3 criteria x 5 fine
+    steps, and tracking the ellipse (628 points) with all 20 seeds x 3 criteria at once."""
+    from vmc_torch.learners import UnitPlant
+    from vmc_torch.tasks import ellipse_points
+    from vmc_torch.tracking import track_path
+
+    plant = pipeline.make_plant({"urdf": "powercube.urdf", "end_link": "tool"}, _camera(), {}, device=dev)
+    out = pipeline.train(plant, {"name": "sc"}, list(range(20)), n_train, workers=workers, compile="auto")
+    sync = torch.cuda.synchronize if dev.startswith("cuda") else (lambda: None)
+    torch.set_num_threads(os.cpu_count() or 1)  # as the entry points (threads=0) for more than 2 seeds
+    t0 = time.perf_counter()
+    pipeline.evaluate_isolated(out.learner, plant, n_test, ["la", "ma", "mc"], 5)
+    sync()
+    isolated = time.perf_counter() - t0
+    x = ellipse_points().to(device=plant.device, dtype=plant.dtype)
+    t0 = time.perf_counter()
+    track_path(out.learner, UnitPlant(plant, limiter=out.learner.limiter), plant.project(x), x, ["la", "ma", "mc"],
+               fine_steps=1, online=True, closed=True)
+    sync()
+    tracking = time.perf_counter() - t0
+    return (f"\nEvaluation ({dev}, torch threads {torch.get_num_threads()}): sc, 20 seeds trained on {n_train:,} samples; "
+            f"isolated (pipeline.evaluate_isolated) {n_test:,} targets x 3 criteria x 5 fine steps: **{isolated:.1f} s**; "
+            f"tracking the ellipse (vmc_torch.tracking.track_path, 628 points, 1 fine step, online) "
+            f"20 seeds x 3 criteria: **{tracking:.1f} s**\n")
 
 
 def _camera():
