@@ -13,6 +13,7 @@ from vmc_torch.learners import RedundantSOM, UnitPlant, build_learner
 from vmc_torch.criteria import choose
 from vmc_torch.learners.base import broyden_update
 from vmc_torch.learners.reach import free_step, step_into_limits
+from vmc_torch.learners.sc import QUAD_SCALE, quad_features, quad_index, quad_jacobian, shift_quadratic
 from vmc_torch.plant import Plant
 from vmc_torch.pipeline import seed_generators
 
@@ -804,3 +805,138 @@ def test_track_error_running_mean_and_max_error_ratio_mask():
     assert c.mask[0, 0].tolist() == [False, True]
     c, _ = lr.with_options(max_error_ratio=6.0).candidates(torch.zeros(1, 1, 4, dtype=F64), None)
     assert c.mask[0, 0].tolist() == [True, True]
+
+
+# ------------------------------------------------------------------------------------ quadratic
+def _quad_learner(**over):
+    return RedundantSOM(1, 10, lattice=[2, 2, 2], **SCHED, capacity=2, dtype=F64,
+                        **{**BARE, "forget": 1.0, "ridge": 1e-9, "ridge_quad": 1e-9, "quadratic": True, **over})
+
+
+def _quad_bank(lr, g):
+    """S = 1, C = 2 as _hand_bank, with the quadratic model at creation: M = [A, 0]."""
+    A0 = 0.1 * torch.randn(1, 2, 6, 4, generator=g, dtype=F64)
+    M0 = torch.cat([A0, torch.zeros(1, 2, 6, 10, dtype=F64)], -1)
+    R = lr._ridge_eye(1, 2, n=14)
+    return {"theta": 0.3 * torch.randn(1, 2, 6, generator=g, dtype=F64), "A": A0.clone(),
+            "v": 0.05 * torch.randn(1, 2, 4, generator=g, dtype=F64), "M": M0, "R": R, "Q": M0 @ R,
+            "pairs": torch.zeros(1, 2, dtype=F64)}
+
+
+def _quad_map(g):
+    """A hand-made curved inverse map g(d) = A d + 1/2 H[d, d] (H symmetric per joint): -> (g, A, H)."""
+    A = torch.randn(6, 4, generator=g, dtype=F64)
+    H = torch.randn(6, 4, 4, generator=g, dtype=F64)
+    H = H + H.transpose(-1, -2)
+    return (lambda d: (A @ d.unsqueeze(-1)).squeeze(-1) + 0.5 * torch.einsum("nkm,...k,...m->...n", H, d, d)), A, H
+
+
+def _feed_quad(lr, bank, gmap, n, g, live):
+    """n calls of learn_jacobians with exact pairs of theta(v) = theta^j + gmap(v - v^j) (slot 0 live)."""
+    for _ in range(n):
+        v0 = bank["v"] + 0.1 * torch.randn(1, 2, 4, generator=g, dtype=F64)
+        v1 = v0 + 0.03 * torch.randn(1, 2, 4, generator=g, dtype=F64)
+        theta = lambda v: bank["theta"] + gmap(v - bank["v"])
+        lr.learn_jacobians(bank, live, None, theta(v0), v0, theta(v1), v1,
+                           lr.schedules.values(torch.tensor(0.0, dtype=F64)))
+
+
+def test_quadratic_rls_recovers_a_curved_map_and_its_jacobian():
+    """Pairs from theta(v) = theta^j + g(v - v^j): the 14-feature RLS recovers A and H to 1e-4 (the
+    linear RLS cannot: its A is off by ~H d), A = M[..., :4] is the Jacobian at the anchor, the
+    coarse offset is the map itself and the landing Jacobian matches a finite difference."""
+    g = torch.Generator().manual_seed(5)
+    gmap, A_t, H_t = _quad_map(g)
+    live = torch.tensor([[True, False]])
+    lr, lin = _quad_learner(), _quad_learner(quadratic=False)
+    b = _quad_bank(lr, g)
+    b_lin = {k: v.clone() for k, v in b.items() if k in ("theta", "A", "v", "pairs")}
+    R4 = lin.ridge * torch.eye(4, dtype=F64)
+    b_lin.update(R=R4.expand(1, 2, 4, 4).clone(), Q=b_lin["A"] @ R4)
+    dead = {k: v[:, 1].clone() for k, v in b.items()}
+    g_lin = torch.Generator().manual_seed(7)
+    _feed_quad(lr, b, gmap, 40, g, live)
+    _feed_quad(lin, b_lin, gmap, 40, g_lin, live)
+    i, j = torch.triu_indices(4, 4)
+    H_coef = H_t[:, i, j] * QUAD_SCALE  # the coefficient of phi / QUAD_SCALE: H_ii (d_i^2 / 2), H_ij (d_i d_j)
+    torch.testing.assert_close(b["M"][0, 0], torch.cat([A_t, H_coef], -1), rtol=0, atol=1e-4)
+    assert torch.equal(b["A"][0, 0], b["M"][0, 0, :, :4])
+    assert float(b["pairs"][0, 0]) == 80
+    assert float((b_lin["A"][0, 0] - A_t).abs().max()) > 1e-2  # a constant A cannot fit it
+    for k, v in dead.items():
+        assert torch.equal(b[k][:, 1], v), k
+    # the model: offset(u) = theta(u) - theta^j, and its Jacobian at a landing = finite difference
+    u = b["v"] + 0.08 * torch.randn(1, 2, 4, generator=g, dtype=F64)
+    offset = lambda uu: (b["M"] @ quad_features(lr.E, uu - b["v"]).unsqueeze(-1)).squeeze(-1)[0, 0]
+    torch.testing.assert_close(offset(u), gmap(u - b["v"])[0, 0], rtol=0, atol=1e-4)
+    J = quad_jacobian(lr.E, b["M"], u - b["v"])[0, 0]
+    h = 1e-6
+    fd = torch.stack([(offset(u + h * e) - offset(u - h * e)) / (2 * h) for e in torch.eye(4, dtype=F64)], -1)
+    torch.testing.assert_close(J, fd, rtol=0, atol=1e-7)
+    torch.testing.assert_close(J, A_t + torch.einsum("nkm,m->nk", H_t, (u - b["v"])[0, 0]), rtol=0, atol=1e-3)
+
+
+def test_shift_quadratic_is_the_fit_around_the_moved_anchor():
+    """Statistics of pairs around anchor v, shifted by delta, equal the statistics of the same pairs
+    around v + delta (R, Q), and M T is the same model seen from the new anchor."""
+    g = torch.Generator().manual_seed(8)
+    E = quad_index(dtype=F64)
+    v, delta = 0.1 * torch.randn(4, generator=g, dtype=F64), 0.05 * torch.randn(4, generator=g, dtype=F64)
+    va, vb = 0.1 * torch.randn(20, 4, generator=g, dtype=F64), 0.1 * torch.randn(20, 4, generator=g, dtype=F64)
+    dth = torch.randn(20, 6, generator=g, dtype=F64)
+    stats = lambda c: ((f := quad_features(E, vb - c) - quad_features(E, va - c)).T @ f, dth.T @ f)
+    R, Q = stats(v)
+    M = torch.randn(6, 14, generator=g, dtype=F64)
+    R1, Q1, M1 = shift_quadratic(E, R, Q, M, delta)
+    R_ref, Q_ref = stats(v + delta)
+    torch.testing.assert_close(R1, R_ref, rtol=0, atol=1e-12)
+    torch.testing.assert_close(Q1, Q_ref, rtol=0, atol=1e-12)
+    u = 0.1 * torch.randn(4, generator=g, dtype=F64)  # theta(u) - theta(v + delta), both ways
+    old = M @ (quad_features(E, u - v) - quad_features(E, delta))
+    torch.testing.assert_close(M1 @ quad_features(E, u - v - delta), old, rtol=0, atol=1e-12)
+
+
+def test_quadratic_ridge_falls_back_to_linear_where_data_are_few():
+    """A large ridge_quad keeps H near 0 on the same curved pairs."""
+    g = torch.Generator().manual_seed(6)
+    gmap, _, _ = _quad_map(g)
+    lr = _quad_learner(ridge=1e-6, ridge_quad=1e3)
+    b = _quad_bank(lr, g)
+    _feed_quad(lr, b, gmap, 10, g, torch.tensor([[True, False]]))
+    assert float(b["M"][0, 0, :, 4:].abs().max()) < 1e-3
+
+
+def test_quadratic_training_and_landing_jacobian_in_the_reach(plant):
+    """quadratic trains (R 14 x 14, re-centred as anchors move), survives bank growth, and its
+    reach's first fine step uses the chosen model's Jacobian at the coarse landing."""
+    data = _unit_data(plant, [0], 120)
+    lr = _train(plant, _sc_cfg(quadratic=True, capacity=2, min_moves=0, limit_aware=False, backtracks=0), [0], data)
+    assert lr.state["R"].shape[-2:] == (14, 14) and lr.state["M"].shape[-2:] == (6, 14)
+    live = torch.arange(lr.capacity) < lr.state["count"].unsqueeze(-1)
+    assert int(live.sum()) > 2 and lr.capacity > 2  # grown
+    dead = ~live
+    torch.testing.assert_close(lr.state["R"][dead], lr._ridge_eye(int(dead.sum()), n=14), rtol=0, atol=0)
+    assert torch.equal(lr.state["A"][live], lr.state["M"][live][..., :4])
+    assert float(lr.state["M"][live][..., 4:].abs().max()) > 1e-4  # it did learn curvature
+    u = data[0][:, :7]
+    uplant = UnitPlant(plant, limiter=True)
+    tc = torch.zeros(1, 7, 6, dtype=F64)
+    res = lr.reach(u, uplant, "la", tc, fine_steps=1)
+    theta0, A, jac = lr.query_local(u, "la", tc)
+    torch.testing.assert_close(res.theta[0], theta0, rtol=0, atol=0)
+    step = (jac(res.v[0]) @ (u - res.v[0]).unsqueeze(-1)).squeeze(-1)
+    torch.testing.assert_close(res.theta[1], (theta0 + step).clamp(-1, 1), rtol=0, atol=1e-12)
+    mid = lr.with_options(fine_point="midpoint").reach(u, uplant, "la", tc, fine_steps=1)
+    step = (jac((res.v[0] + u) / 2) @ (u - res.v[0]).unsqueeze(-1)).squeeze(-1)
+    torch.testing.assert_close(mid.theta[1], (theta0 + step).clamp(-1, 1), rtol=0, atol=1e-12)
+    plain = lr.with_options(fine_point="anchor").reach(u, uplant, "la", tc, fine_steps=1)
+    torch.testing.assert_close(plain.theta[0], res.theta[0], rtol=0, atol=0)
+    assert float((plain.theta[1] - res.theta[1]).abs().max()) > 1e-6
+
+
+@pytest.mark.parametrize("over", [dict(ridge_quad=0.0), dict(quadratic=True, jacobian="eq26"),
+                                  dict(quadratic=True, anchor=False), dict(quadratic=True, fine_jacobian=True),
+                                  dict(quadratic=True, branch_anchor=0.3), dict(fine_point="x")])
+def test_quadratic_bad_combinations_raise_config_error(over):
+    with pytest.raises(ConfigError, match="model.(ridge_quad|quadratic|fine_point)"):
+        RedundantSOM(1, 10, lattice=[2, 2, 2], **SCHED, dtype=F64, **over)

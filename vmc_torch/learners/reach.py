@@ -5,7 +5,7 @@ The loop itself only moves the arm and looks; each refinement is a `ReachPart` w
 read and change one `ReachState`, called in the order the learner lists its parts:
 
     begin(r, ...)   once, before the coarse move (may supply the coarse output, e.g. Restarts)
-    before_step(r)  at the start of each fine step (Probe)
+    before_step(r)  at the start of each fine step (LandingJacobian, Probe)
     shape_step(r)   on the proposed step r.step (LimitAware, Restarts)
     after_move(r)   after the arm moved to r.new and looked (Backtrack)
     learn(r)        from the move just tried (Broyden)
@@ -173,6 +173,24 @@ class Probe(ReachPart):
         self.probed, r.stalled = self.probed + probe_now, r.stalled & ~probe_now
 
 
+class LandingJacobian(ReachPart):
+    """Eq. (28) with a curved local model: the first fine step uses the chosen model's Jacobian at
+    the coarse landing v0 (midpoint: at (v0 + u) / 2) instead of its constant A (later steps
+    refine that by Broyden). Needs the learner's `query_local` -> (theta0, A,
+    jacobian_at(v [S, T, 4]) -> [S, T, 6, 4])."""
+
+    def __init__(self, midpoint: bool = False):
+        self.midpoint = bool(midpoint)
+
+    def begin(self, r: ReachState, learner, criterion, theta_current):
+        theta0, A, self.jacobian_at = learner.query_local(r.u, criterion, theta_current)
+        return theta0, A
+
+    def before_step(self, r: ReachState) -> None:
+        if r.k == 1:
+            r.A = self.jacobian_at((r.v + r.u) / 2 if self.midpoint else r.v)
+
+
 class Restarts(ReachPart):
     """§4.4: a reach still stalled moves to the criterion's next candidate (its coarse output and
     A) instead of a fine step, up to `times` times; needs the learner's `ranked`."""
@@ -279,5 +297,5 @@ def step_into_limits(theta: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
     return ratio.clamp(0.0, 1.0).amin(dim=-1)
 
 
-__all__ = ["ReachState", "ReachPart", "reach", "LimitAware", "StallWatch", "Probe", "Restarts", "Backtrack",
+__all__ = ["ReachState", "ReachPart", "reach", "LandingJacobian", "LimitAware", "StallWatch", "Probe", "Restarts", "Backtrack",
            "Broyden", "probe_jacobian", "position_pinv", "free_step", "step_into_limits"]

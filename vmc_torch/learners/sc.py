@@ -31,6 +31,11 @@ departs from; the learner only commands the arm and looks (no model Jacobian, no
   times); after that it moves to the criterion's next candidate (its coarse output, Eq. 27)
   instead of a fine step (up to `restarts` times). Neither acts before the second fine step, so
   Table III's one-fine-step figure is the network's alone.
+- quadratic (Eqs. 23, 26, 28): each sub-cluster's local inverse is second order,
+  theta(v) = theta^j + A d + H[d, d] / 2 with d = v - v^j, fitted by the same RLS over the
+  displacement pairs with 14 features (the 4 of dv and the 10 differences of d_i d_j / 2, a larger
+  ridge on these so it falls back to linear where data are few); the coarse move uses it, and the
+  first fine step uses its Jacobian at the landing (A + H d0) instead of the constant A.
 - limit_aware (§4.4): candidates whose coarse output leaves the limits are dropped when another
   is inside; components that push a joint already on its limit outward are dropped, and what is
   left of every coarse offset and fine step is scaled (direction kept) to stay inside, so no
@@ -46,10 +51,52 @@ import torch
 from ..criteria import Candidates, choose
 from ..errors import ConfigError
 from .base import TEST_TIME, UnitPlant
-from .reach import Backtrack, Broyden, LimitAware, Probe, Restarts, StallWatch, free_step, step_into_limits
+from .reach import (Backtrack, Broyden, LandingJacobian, LimitAware, Probe, Restarts, StallWatch, free_step,
+                    step_into_limits)
 from .sc_paper import SubclusterOptions, SubclusterSOM, _mv
 
 JACOBIAN_RULES = ("rls", "eq26")
+# quadratic: where the first fine step takes the model's Jacobian: at the anchor (the constant A),
+# the landing v0, or midway to the target (v0 + u) / 2, where it is the model's own secant
+# g(u) - g(v0) = J((v0 + u) / 2) (u - v0), exact for a quadratic
+FINE_POINTS = ("anchor", "landing", "midpoint")
+QUAD_SCALE = 0.1  # quadratic: the products d_i d_j are divided by this (normalised px, ~a neuron's cell,
+# ~14 px) so the quadratic features are as large as dv and ridge_quad reads in the units of ridge
+
+
+def quad_index(device=None, dtype=None) -> torch.Tensor:
+    """E [10, 4, 4] with phi_p(d) = 1/2 sum_km E_pkm d_k d_m: the 10 unique products d_i^2 / 2 (i = j)
+    and d_i d_j (i < j); the derivative is dphi_p / dd_k = sum_m E_pkm d_m."""
+    i, j = torch.triu_indices(4, 4)
+    E = torch.zeros(10, 4, 4, device=device, dtype=dtype)
+    E[torch.arange(10), i, j] = 1.0
+    E[torch.arange(10), j, i] = 1.0
+    return E
+
+
+def quad_features(E: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+    """[d, phi(d) / QUAD_SCALE]: d [..., 4] -> [..., 14] (a pair's features are f(d_b) - f(d_a))."""
+    phi = 0.5 * torch.einsum("pkm,...k,...m->...p", E, d, d)
+    return torch.cat([d, phi / QUAD_SCALE], dim=-1)
+
+
+def quad_jacobian(E: torch.Tensor, M: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+    """dtheta/dv of theta = M f(d) at d [..., 4]: M [..., 6, 14] -> [..., 6, 4] (A + H d)."""
+    dphi = torch.einsum("pkm,...m->...pk", E, d) / QUAD_SCALE  # [..., 10, 4]
+    return M[..., :4] + M[..., 4:] @ dphi
+
+
+def shift_quadratic(E: torch.Tensor, R: torch.Tensor, Q: torch.Tensor, M: torch.Tensor, delta: torch.Tensor):
+    """Re-centre a quadratic RLS on an anchor moved by delta [..., 4]: with d = d' + delta a pair's
+    features are f = T f', T = [[I, 0], [B, I]], B = dphi/dd at delta (/ QUAD_SCALE), so the same
+    pairs give R' = T^-1 R T^-T, Q' = Q T^-T and M' = M T (exact: the fit is unchanged).
+    R [..., 14, 14], Q, M [..., 6, 14] -> (R', Q', M')."""
+    B = torch.einsum("pkm,...k->...pm", E, delta) / QUAD_SCALE  # [..., 10, 4]
+    T = torch.eye(14, device=R.device, dtype=R.dtype).expand(*B.shape[:-2], 14, 14).clone()
+    T_inv = T.clone()
+    T[..., 4:, :4] = B
+    T_inv[..., 4:, :4] = -B
+    return T_inv @ R @ T_inv.transpose(-1, -2), Q @ T_inv.transpose(-1, -2), M @ T
 
 
 @dataclass
@@ -63,6 +110,9 @@ class SCOptions(SubclusterOptions):
     forget: float = 0.9  # RLS forgetting factor
     ridge: float = 1e-4  # RLS ridge (normalised px^2)
     explore: float = 0.05  # Eq. (24): std of the joint perturbation on training fine moves (normalised)
+    quadratic: bool = False  # Eqs. (23), (26): a second-order local inverse theta^j + A d + H[d, d] / 2 by RLS (module docstring)
+    ridge_quad: float = 1e-3  # ... RLS ridge on its quadratic coefficients (features scaled by QUAD_SCALE)
+    fine_point: str = field(default="landing", metadata=TEST_TIME)  # ... where Eq. (28)'s first fine step (and the training fine move) takes its Jacobian: anchor | landing | midpoint
     coarse_pairs: bool = True  # RLS: A also learns from the coarse pair (anchor -> landing), not only the fine one
     fine_jacobian: bool = False  # a second RLS Jacobian A_f per sub-cluster from the fine pairs only, for the fine steps
     forget_fine: float = 0.0  # ... its forgetting factor (0: forget)
@@ -94,6 +144,14 @@ class SCOptions(SubclusterOptions):
             raise ConfigError(f"model.forget_fine must be in [0, 1] (0: model.forget), got {self.forget_fine}")
         if not self.ridge > 0:
             raise ConfigError(f"model.ridge must be > 0, got {self.ridge}")
+        if self.fine_point not in FINE_POINTS:
+            raise ConfigError(f"model.fine_point {self.fine_point!r} not supported. Available: {', '.join(FINE_POINTS)}")
+        if not self.ridge_quad > 0:
+            raise ConfigError(f"model.ridge_quad must be > 0, got {self.ridge_quad}")
+        if self.quadratic and (self.jacobian != "rls" or not self.anchor or self.fine_jacobian or self.branch_anchor > 0):
+            raise ConfigError(f"model.quadratic needs model.jacobian=rls, model.anchor=true, model.fine_jacobian=false "
+                              f"and model.branch_anchor=0, got {self.jacobian}, {self.anchor}, {self.fine_jacobian}, "
+                              f"{self.branch_anchor}")
         if self.fine_jacobian and self.jacobian != "rls":
             raise ConfigError("model.fine_jacobian needs model.jacobian=rls")
         if not self.explore >= 0:
@@ -120,18 +178,26 @@ class SCOptions(SubclusterOptions):
 
 
 class RedundantSOM(SubclusterSOM):
-    """State adds v [S, L, C, 4] (image anchors), R [S, L, C, 4, 4], Q [S, L, C, 6, 4] (RLS
-    statistics) and pairs [S, L, C] (displacement pairs each A^j has learnt from)."""
+    """State adds v [S, L, C, 4] (image anchors), R [S, L, C, F, F], Q [S, L, C, 6, F] (RLS
+    statistics over F features: 4, or 14 with quadratic) and pairs [S, L, C] (displacement pairs
+    each A^j has learnt from); quadratic adds M [S, L, C, 6, 14], the model theta = theta^j +
+    M f(v - v^j) (f = quad_features; re-centred whenever Eq. (22) moves the anchor, see
+    shift_quadratic), and A = M[..., :4] is then its Jacobian at the anchor."""
 
     name = "sc"
     Options = SCOptions
     BANK = ("theta", "A", "v", "R", "Q", "pairs")
     FINE_BANK = ("Af", "Rf", "Qf")  # fine_jacobian: the fine steps' own RLS Jacobian and statistics
+    QUAD_BANK = ("M",)  # quadratic: the second-order model
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
+        self.n_features = 14 if self.quadratic else 4  # F: the RLS regresses dtheta on F features
+        self.E = quad_index(self.device, self.dtype)
         if self.fine_jacobian:
             self.BANK = type(self).BANK + self.FINE_BANK
+        if self.quadratic:
+            self.BANK = self.BANK + self.QUAD_BANK
         if self.track_error > 0:
             self.BANK = self.BANK + ("err",)
 
@@ -144,6 +210,8 @@ class RedundantSOM(SubclusterSOM):
             parts.append(StallWatch(self.stall_ratio, self.stall_px))
         if self.probe:
             parts.append(Probe(self.probe, self.probe_step))
+        if self.quadratic and self.fine_point != "anchor" and own_query:  # first: Probe may replace its A later
+            parts.insert(0, LandingJacobian(self.fine_point == "midpoint"))
         if self.limit_aware:
             parts.append(LimitAware())
         if restarts:
@@ -155,9 +223,10 @@ class RedundantSOM(SubclusterSOM):
         return parts
 
     def state_shapes(self):
-        S, L, n = self.n_seeds, self.lattice.size, self.n_joints
-        return {**super().state_shapes(), "v": (S, L, None, 4), "R": (S, L, None, 4, 4),
-                "Q": (S, L, None, n, 4), "pairs": (S, L, None),
+        S, L, n, F = self.n_seeds, self.lattice.size, self.n_joints, self.n_features
+        return {**super().state_shapes(), "v": (S, L, None, 4), "R": (S, L, None, F, F),
+                "Q": (S, L, None, n, F), "pairs": (S, L, None),
+                **({"M": (S, L, None, n, F)} if self.quadratic else {}),
                 **({"Af": (S, L, None, n, 4), "Rf": (S, L, None, 4, 4), "Qf": (S, L, None, n, 4)}
                    if self.fine_jacobian else {}),
                 **({"err": (S, L, None)} if self.track_error > 0 else {})}
@@ -171,20 +240,27 @@ class RedundantSOM(SubclusterSOM):
         super().init_state(generators)
         S, L, C, n = self.n_seeds, self.lattice.size, self.capacity, self.n_joints
         z = lambda *shape: torch.zeros(S, L, C, *shape, device=self.device, dtype=self.dtype)
-        self.state.update(v=z(4), R=self._ridge_eye(S, L, C), Q=z(n, 4), pairs=z())
+        F = self.n_features
+        self.state.update(v=z(4), R=self._ridge_eye(S, L, C, n=F), Q=z(n, F), pairs=z())
+        if self.quadratic:
+            self.state.update(M=z(n, F))
         if self.fine_jacobian:
             self.state.update(Af=z(n, 4), Rf=self._ridge_eye(S, L, C), Qf=z(n, 4))
         if self.track_error > 0:
             self.state.update(err=z())
 
-    def _ridge_eye(self, *lead) -> torch.Tensor:
-        return self.ridge * torch.eye(4, device=self.device, dtype=self.dtype).expand(*lead, 4, 4).clone()
+    def _ridge_eye(self, *lead, n: int = 4) -> torch.Tensor:
+        """The RLS ridge [*lead, n, n]: ridge on the 4 linear features, ridge_quad on the quadratic ones."""
+        eye = self.ridge * torch.eye(n, device=self.device, dtype=self.dtype)
+        if n > 4:
+            eye[4:, 4:] = eye[4:, 4:] * (self.ridge_quad / self.ridge)
+        return eye.expand(*lead, n, n).clone()
 
     def grow(self, capacity: int) -> None:
         old = self.capacity
         super().grow(capacity)
         if self.capacity > old:  # a padded slot's R is the ridge, so it stays invertible
-            self.state["R"][:, :, old:] = self._ridge_eye(1, 1, 1)
+            self.state["R"][:, :, old:] = self._ridge_eye(1, 1, 1, n=self.n_features)
             if self.fine_jacobian:
                 self.state["Rf"][:, :, old:] = self._ridge_eye(1, 1, 1)
 
@@ -199,9 +275,13 @@ class RedundantSOM(SubclusterSOM):
         S, C = new.shape
         m = new.unsqueeze(-1)
         bank["v"] = torch.where(m, u_t.unsqueeze(1), bank["v"])  # the anchor: where theta_t was seen
-        R0 = self._ridge_eye(S, C)
+        R0 = self._ridge_eye(S, C, n=self.n_features)
+        M0 = bank["A"]
+        if self.quadratic:  # linear at creation: M = [A, 0]
+            M0 = torch.cat([M0, M0.new_zeros(*M0.shape[:-1], 10)], dim=-1)
+            bank["M"] = torch.where(m.unsqueeze(-1), M0, bank["M"])
         bank["R"] = torch.where(m.unsqueeze(-1), R0, bank["R"])
-        bank["Q"] = torch.where(m.unsqueeze(-1), bank["A"] @ R0, bank["Q"])  # so Q R^-1 = A at creation
+        bank["Q"] = torch.where(m.unsqueeze(-1), M0 @ R0, bank["Q"])  # so Q R^-1 = A (M) at creation
         bank["pairs"] = torch.where(new, torch.zeros_like(bank["pairs"]), bank["pairs"])
         if self.fine_jacobian:  # A_f starts as A
             bank["Af"] = torch.where(m.unsqueeze(-1), bank["A"], bank["Af"])
@@ -214,11 +294,26 @@ class RedundantSOM(SubclusterSOM):
             return 0.0
         moved = live & (h_sub > 1e-9)
         v, _ = plant.observe(bank["theta"])
-        bank["v"] = torch.where(moved.unsqueeze(-1), v, bank["v"])
+        v = torch.where(moved.unsqueeze(-1), v, bank["v"])
+        if self.quadratic:  # the model is around the anchor: re-centre it where the anchor moved
+            bank["R"], bank["Q"], bank["M"] = shift_quadratic(self.E, bank["R"], bank["Q"], bank["M"], v - bank["v"])
+            bank["A"] = bank["M"][..., :4]
+        bank["v"] = v
         return moved.sum(-1).to(self.dtype)
 
     def coarse_anchor(self, bank, mu) -> torch.Tensor:
         return bank["v"] if self.anchor else super().coarse_anchor(bank, mu)
+
+    def coarse_offset(self, bank, mu, u) -> torch.Tensor:
+        if not self.quadratic:
+            return super().coarse_offset(bank, mu, u)
+        return _mv(bank["M"], quad_features(self.E, u - bank["v"]))
+
+    def fine_map(self, bank, v0, u) -> torch.Tensor:
+        if not self.quadratic or self.fine_point == "anchor":
+            return bank["A"]
+        at = (v0 + u) / 2 if self.fine_point == "midpoint" else v0
+        return quad_jacobian(self.E, bank["M"], at - bank["v"])
 
     def fine_excitation(self, streams) -> torch.Tensor | float:
         explore = streams.get("explore")
@@ -229,12 +324,13 @@ class RedundantSOM(SubclusterSOM):
             super().learn_jacobians(bank, live, u_t, theta0, v0, theta1, v1, lr)
             bank["pairs"] = bank["pairs"] + live
             return
+        if self.quadratic:
+            self._learn_quadratic(bank, live, u_t, theta0, v0, theta1, v1)
+            return
         # the displacement pairs of this step's moves: coarse (from the anchor) and fine
         pairs = [(theta1 - theta0, v1 - v0)]
-        if self.track_error > 0:  # running mean of the coarse move's image error; its first value at once
-            e = (v0 - u_t.unsqueeze(1)).norm(dim=-1)
-            upd = torch.where(bank["pairs"] > 0, torch.lerp(bank["err"], e, self.track_error), e)
-            bank["err"] = torch.where(live, upd, bank["err"])
+        if self.track_error > 0:
+            self._track_error(bank, live, u_t, v0)
         if self.fine_jacobian:
             self._rls(bank, live, "Af", "Rf", "Qf", pairs, self.forget_fine or self.forget)
         if self.anchor and self.coarse_pairs:
@@ -242,12 +338,32 @@ class RedundantSOM(SubclusterSOM):
         self._rls(bank, live, "A", "R", "Q", pairs, self.forget)
         bank["pairs"] = bank["pairs"] + live * len(pairs)
 
+    def _track_error(self, bank, live, u_t, v0) -> None:
+        """Running mean of the coarse move's image error (track_error > 0); its first value at once."""
+        e = (v0 - u_t.unsqueeze(1)).norm(dim=-1)
+        upd = torch.where(bank["pairs"] > 0, torch.lerp(bank["err"], e, self.track_error), e)
+        bank["err"] = torch.where(live, upd, bank["err"])
+
+    def _learn_quadratic(self, bank, live, u_t, theta0, v0, theta1, v1) -> None:
+        """quadratic: the RLS of M over the pair features f(d_b) - f(d_a) (d = v - v^j) of the fine
+        pair and (coarse_pairs) the coarse pair from the anchor (f(0) = 0); A = M[..., :4]."""
+        if self.track_error > 0:
+            self._track_error(bank, live, u_t, v0)
+        f0 = quad_features(self.E, v0 - bank["v"])
+        pairs = [(theta1 - theta0, quad_features(self.E, v1 - bank["v"]) - f0)]
+        if self.coarse_pairs:
+            pairs.append((theta0 - bank["theta"], f0))
+        self._rls(bank, live, "M", "R", "Q", pairs, self.forget)
+        bank["A"] = torch.where(live[..., None, None], bank["M"][..., :4], bank["A"])
+        bank["pairs"] = bank["pairs"] + live * len(pairs)
+
     def _rls(self, bank, live, kA, kR, kQ, pairs, forget: float) -> None:
-        """One forgetting step of least squares A = Q R^-1 over the displacement pairs [(dtheta, dv)]."""
+        """One forgetting step of least squares A = Q R^-1 over the displacement pairs [(dtheta, dv)]
+        (dv: the pair's F features)."""
         lam = forget ** len(pairs)
         m = live[..., None, None]
         R, Q = bank[kR], bank[kQ]
-        R_new, Q_new = lam * R + (1 - lam) * self._ridge_eye(), lam * Q  # the ridge decays back in: R stays invertible
+        R_new, Q_new = lam * R + (1 - lam) * self._ridge_eye(n=R.shape[-1]), lam * Q  # the ridge decays back in: R stays invertible
         for dtheta, dv in pairs:
             R_new = R_new + dv.unsqueeze(-1) * dv.unsqueeze(-2)
             Q_new = Q_new + dtheta.unsqueeze(-1) * dv.unsqueeze(-2)
@@ -281,8 +397,17 @@ class RedundantSOM(SubclusterSOM):
             h = torch.exp(-self.lattice.dist2[mu] / self.online_anchor_sigma ** 2)  # [S, T, L]
             similar = (th.unsqueeze(1) - th_b[:, :, None, None]).norm(dim=-1) < self.K  # [S, T, L, C]
             w = self.online_anchor_eta * h.unsqueeze(-1) * (live.unsqueeze(1) & similar) * ok[..., None, None]
-            self.state["v"] = self.state["v"] + torch.einsum("stlc,std->slcd", w, e)
+            self.state["v"] = self.state["v"] + torch.einsum("stlc,std->slcd", w, e)  # quadratic: M moves with it
         super().adapt(u, result, plant, criterion, theta_current)
+
+    def update_jacobian(self, mu, beta, dtheta, dv, rate: float) -> None:
+        """Eq. (26) online; quadratic: the model's linear part M[..., :4] is A, and follows it."""
+        if not self.quadratic:
+            return super().update_jacobian(mu, beta, dtheta, dv, rate)
+        idx = self.seeds.view(-1, *([1] * (mu.dim() - 1)))
+        A_old = self.state["A"][idx, mu, beta]
+        super().update_jacobian(mu, beta, dtheta, dv, rate)
+        self.state["M"][idx, mu, beta, :, :4] += self.state["A"][idx, mu, beta] - A_old
 
     # ------------------------------------------------------------------ solving
     def trained_only(self, mask: torch.Tensor, mu: torch.Tensor) -> torch.Tensor:
@@ -318,7 +443,9 @@ class RedundantSOM(SubclusterSOM):
             best = torch.where(mask, err, torch.full_like(err, float("inf"))).amin(-1, keepdim=True)
             mask = mask & (err <= self.max_error_ratio * best)
         offset = c.theta0 - c.theta_centre
-        if self.anchor:  # Eq. (23) around the anchor v^j instead of w_mu
+        if self.quadratic:  # Eq. (23) to second order around the anchor
+            offset = _mv(self.state["M"][idx, mu], quad_features(self.E, u.unsqueeze(-2) - v_anchor))
+        elif self.anchor:  # Eq. (23) around the anchor v^j instead of w_mu
             offset = _mv(c.A, u.unsqueeze(-2) - v_anchor)
         theta0 = c.theta_centre + offset
         if self.limit_aware:
@@ -335,6 +462,15 @@ class RedundantSOM(SubclusterSOM):
         if self.branch_anchor > 0 and self.anchor:
             theta0, A = self.branch_nearest(u, theta0, A)
         return theta0, A
+
+    def query_local(self, u: torch.Tensor, criterion="la", theta_current=None):
+        """quadratic: `query`'s answer and the chosen sub-cluster's model Jacobian as a function of
+        the image: -> (theta0 [S, T, 6], A [S, T, 6, 4], jacobian_at(v [S, T, 4]) -> [S, T, 6, 4])."""
+        c, mu = self.candidates(u, theta_current)
+        beta = choose(c, criterion)  # as ranked(.., 1)[0]: the query's choice
+        idx = self.seeds.view(-1, 1)
+        M, v_anchor = self.state["M"][idx, mu, beta], self.state["v"][idx, mu, beta]  # [S, T, 6, 14], [S, T, 4]
+        return self.pick(c.theta0, beta), self.pick(c.A, beta), lambda v: quad_jacobian(self.E, M, v - v_anchor)
 
     def branch_nearest(self, u: torch.Tensor, theta_ref: torch.Tensor, A_ref: torch.Tensor, chunk: int = 256):
         """The criterion chose a branch (its coarse output theta_ref [S, T, 6]); the same branch is

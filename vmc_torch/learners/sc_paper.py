@@ -149,11 +149,11 @@ class SubclusterSOM(Learner):
         live = slot < N.unsqueeze(-1)
         extra_moves = self.after_clustering(bank, h_sub, live, plant)
         # step 5: coarse movements of every sub-cluster, Eq. (23)
-        A = bank["A"]
-        theta0, _ = plant.command(bank["theta"] + _mv(A, (u_t.unsqueeze(1) - self.coarse_anchor(bank, mu))))
+        theta0, _ = plant.command(bank["theta"] + self.coarse_offset(bank, mu, u_t.unsqueeze(1)))
         v0, _ = plant.observe(theta0)
         # step 6: fine movements, Eq. (24)
-        theta1, _ = plant.command(theta0 + _mv(A, u_t.unsqueeze(1) - v0) + self.fine_excitation(streams))
+        theta1, _ = plant.command(theta0 + _mv(self.fine_map(bank, v0, u_t.unsqueeze(1)), u_t.unsqueeze(1) - v0)
+                                  + self.fine_excitation(streams))
         v1, x1 = plant.observe(theta1)
         # step 7: the Jacobians
         self.learn_jacobians(bank, live, u_t, theta0, v0, theta1, v1, lr)
@@ -185,6 +185,15 @@ class SubclusterSOM(Learner):
     def coarse_anchor(self, bank, mu) -> torch.Tensor:
         """Where Eq. (23) linearises: the winner's weight w_mu [S, 1, 4] (after Eq. (13))."""
         return self.gather_neuron("w", mu).unsqueeze(1)
+
+    def coarse_offset(self, bank, mu, u) -> torch.Tensor:
+        """The training coarse move of Eq. (23) from each centre: A (u - anchor), u [S, 1, 4] -> [S, C, 6]."""
+        return _mv(bank["A"], u - self.coarse_anchor(bank, mu))
+
+    def fine_map(self, bank, v0, u) -> torch.Tensor:
+        """The map of the training fine move Eq. (24) from the landings v0 [S, C, 4] to u [S, 1, 4]:
+        A [S, C, 6, 4]."""
+        return bank["A"]
 
     def fine_excitation(self, streams) -> torch.Tensor | float:
         """Added to the training fine move of Eq. (24); §4.2: nothing."""
