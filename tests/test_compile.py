@@ -23,10 +23,10 @@ def plant64():
     return Plant.default(dtype=torch.float64)
 
 
-def _setup(plant, name, S=2, n=N_STEPS):
+def _setup(plant, name, S=2, n=N_STEPS, **options):
     seeds = list(range(S))
     theta, _, u = make_training_data(plant, seeds, n)
-    lr = build_learner(name, S, n, plant.n_joints, "cpu", torch.float64, lattice=[3, 3, 3])
+    lr = build_learner(name, S, n, plant.n_joints, "cpu", torch.float64, lattice=[3, 3, 3], **options)
     lr.init_state(seed_generators(seeds, "cpu", 0))
     per = [lr.draw_streams(n, g) for g in seed_generators(seeds, "cpu", 2)]
     streams = {k: torch.stack([p[k] for p in per]) for k in (per[0] if per else {})}
@@ -68,16 +68,33 @@ def test_step_is_one_graph_and_matches_eager(plant64, name):
 
 
 @pytest.mark.skipif(compile_support("cpu") is not None, reason=f"inductor cannot compile here: {compile_support('cpu')}")
-def test_fit_compiled_with_inductor_matches_eager(plant64):
-    """Learner.fit(compile=True) (inductor, fullgraph) trains sc to the eager state to 1e-5."""
+@pytest.mark.parametrize("options", [dict(quadratic=False), {}])
+def test_fit_compiled_with_inductor_matches_eager(plant64, options):
+    """Learner.fit(compile=True) (inductor, fullgraph) trains sc to the eager state: to 1e-5 with the
+    linear RLS. The quadratic RLS (default) is a feedback loop that amplifies rounding (inductor
+    fuses and reorders sums): a 1e-15 relative change of the inputs alone moves its eager A by
+    ~1e-4 after these 200 steps (linear: 5e-8), so there compiled and eager may differ by no more
+    than 100x what that input rounding does (and 1e-5 at least)."""
     torch._dynamo.reset()
-    lr_e, up, U, TH, st = _setup(plant64, "sc")
+    lr_e, up, U, TH, st = _setup(plant64, "sc", **options)
     lr_e.fit(U, TH, up, streams=st)
-    lr_c, up, U, TH, st = _setup(plant64, "sc")
+    lr_c, up, U, TH, st = _setup(plant64, "sc", **options)
     lr_c.fit(U, TH, up, streams=st, compile=True)
     assert lr_c.compiled, "fit(compile=True) fell back to the eager step"
     assert lr_c.compile_seconds > 0
-    _assert_close(lr_e.state, lr_c.state)
+    if options.get("quadratic", True) is False:
+        _assert_close(lr_e.state, lr_c.state)
+        return
+    lr_p, up, U, TH, st = _setup(plant64, "sc", **options)
+    lr_p.fit(U * (1 + 1e-15), TH, up, streams=st)
+    assert lr_e.state.keys() == lr_c.state.keys()
+    for k, ref in lr_e.state.items():
+        if ref.is_floating_point():
+            rounding = (ref - lr_p.state[k]).abs().max().item()
+            err = (ref - lr_c.state[k]).abs().max().item()
+            assert err <= max(1e-5, 100 * rounding), f"{k}: compiled and eager differ by {err:.3g} (rounding: {rounding:.3g})"
+        else:
+            assert torch.equal(ref, lr_c.state[k]), k
 
 
 def test_step_runner_falls_back_without_a_compiler(monkeypatch, capsys):

@@ -20,8 +20,10 @@ from vmc_torch.pipeline import seed_generators
 F64 = torch.float64
 SCHED = {"eta_w": [0.5, 0.1], "eta_t": [0.6, 0.3], "eta_a": [0.9, 0.5], "sigma": [1.0, 0.3]}
 # hand-made learners: every test-time refinement and the online anchor rule off, so each mechanism
-# is checked against its own hand-worked reference (the defaults are SCOptions')
-BARE = dict(forget=0.95, explore=0.02, max_cond_ratio=0.0, anchor_radius=0.0, online_anchor_eta=0.0, probe=0)
+# is checked against its own hand-worked reference (the defaults are SCOptions'); their banks are
+# the linear RLS's (4 features, no err): the quadratic model has its own tests at the end
+BARE = dict(forget=0.95, explore=0.02, max_cond_ratio=0.0, anchor_radius=0.0, online_anchor_eta=0.0, probe=0,
+            quadratic=False, track_error=0.0, max_error_ratio=0.0)
 
 
 # ------------------------------------------------------------------------------------ fixtures
@@ -354,10 +356,10 @@ def test_bank_growth_equals_large_capacity(plant):
             torch.testing.assert_close(a[:, :, :C], b[:, :, :C], rtol=0, atol=1e-12, msg=k)
         else:
             torch.testing.assert_close(a, b, rtol=0, atol=1e-12, msg=k)
-    ridge = small.ridge * torch.eye(4, dtype=F64)
+    F = small.n_features  # 14: the quadratic RLS (default)
     for lr in (small, big):
         dead = torch.arange(lr.capacity) >= lr.state["count"].unsqueeze(-1)  # [S, L, C]
-        assert torch.equal(lr.state["R"][dead], ridge.expand(int(dead.sum()), 4, 4))
+        assert torch.equal(lr.state["R"][dead], lr._ridge_eye(int(dead.sum()), n=F))
         for k in ("theta", "A", "Q", "v", "pairs"):
             assert int(torch.count_nonzero(lr.state[k][dead])) == 0, k
 
@@ -536,6 +538,7 @@ def test_reach_backtracking(plant, trained):
     frac, final, n_frozen = {}, {}, {}
     for bt in (0, 3):
         lr.limit_aware, lr.backtracks = True, bt
+        lr.fine_point = "anchor"  # the reference steps with the query's A (the landing Jacobian: below)
         res = lr.reach(u, up, "ma", None, fine_steps=fine)
         assert not bool(res.outside.any()) and float(res.theta.abs().max()) <= 1.0
         theta, v, moves, halvings, frozen = _backtrack_reference(lr, up, u, res, bt)
@@ -553,7 +556,7 @@ def test_reach_backtracking(plant, trained):
         final[bt] = float(err[-1].mean())
         if bt:
             assert int(halvings.sum()) > 50  # backtracking acted
-    lr.backtracks = 3
+    lr.backtracks, lr.fine_point = 3, "landing"
     print(f"\nfraction of targets whose image error never grows over {fine} fine steps: "
           f"backtracks=0 {frac[0]:.3f}, backtracks=3 {frac[3]:.3f}; final mean error (unit) {final}; "
           f"targets with a frozen step (a joint on its limit) {n_frozen}")
@@ -565,8 +568,8 @@ def test_reach_backtracking(plant, trained):
 def test_flags_change_the_jacobians(plant):
     data = _unit_data(plant, [0], 30)
     base = _train(plant, _sc_cfg(), [0], data)
-    eq26 = _train(plant, _sc_cfg(jacobian="eq26"), [0], data)
-    no_anchor = _train(plant, _sc_cfg(anchor=False), [0], data)
+    eq26 = _train(plant, _sc_cfg(jacobian="eq26", quadratic=False), [0], data)
+    no_anchor = _train(plant, _sc_cfg(anchor=False, quadratic=False), [0], data)
     for other in (eq26, no_anchor):
         assert torch.equal(other.state["count"], base.state["count"])
         assert float((other.state["A"] - base.state["A"]).abs().max()) > 1e-3
@@ -923,14 +926,14 @@ def test_quadratic_training_and_landing_jacobian_in_the_reach(plant):
     tc = torch.zeros(1, 7, 6, dtype=F64)
     res = lr.reach(u, uplant, "la", tc, fine_steps=1)
     theta0, A, jac = lr.query_local(u, "la", tc)
-    torch.testing.assert_close(res.theta[0], theta0, rtol=0, atol=0)
+    torch.testing.assert_close(res.theta[0], theta0.clamp(-1, 1), rtol=0, atol=0)
     step = (jac(res.v[0]) @ (u - res.v[0]).unsqueeze(-1)).squeeze(-1)
-    torch.testing.assert_close(res.theta[1], (theta0 + step).clamp(-1, 1), rtol=0, atol=1e-12)
+    torch.testing.assert_close(res.theta[1], (res.theta[0] + step).clamp(-1, 1), rtol=0, atol=1e-12)
     mid = lr.with_options(fine_point="midpoint").reach(u, uplant, "la", tc, fine_steps=1)
     step = (jac((res.v[0] + u) / 2) @ (u - res.v[0]).unsqueeze(-1)).squeeze(-1)
-    torch.testing.assert_close(mid.theta[1], (theta0 + step).clamp(-1, 1), rtol=0, atol=1e-12)
+    torch.testing.assert_close(mid.theta[1], (res.theta[0] + step).clamp(-1, 1), rtol=0, atol=1e-12)
     plain = lr.with_options(fine_point="anchor").reach(u, uplant, "la", tc, fine_steps=1)
-    torch.testing.assert_close(plain.theta[0], res.theta[0], rtol=0, atol=0)
+    torch.testing.assert_close(plain.theta[0], res.theta[0], rtol=0, atol=0)  # the same coarse move
     assert float((plain.theta[1] - res.theta[1]).abs().max()) > 1e-6
 
 
@@ -940,3 +943,29 @@ def test_quadratic_training_and_landing_jacobian_in_the_reach(plant):
 def test_quadratic_bad_combinations_raise_config_error(over):
     with pytest.raises(ConfigError, match="model.(ridge_quad|quadratic|fine_point)"):
         RedundantSOM(1, 10, lattice=[2, 2, 2], **SCHED, dtype=F64, **over)
+
+
+def test_quadratic_training_fine_step_and_recentring_fast_path():
+    """The training fine move is J(landing) (u - v0) (midpoint: J((v0 + u) / 2)), and the one-slot
+    re-centring (sigma_sub <= ONE_MOVED_SIGMA) equals shift_quadratic over every slot."""
+    g = torch.Generator().manual_seed(9)
+    lr = _quad_learner()
+    b = _quad_bank(lr, g)
+    b["M"] = torch.randn(1, 2, 6, 14, generator=g, dtype=F64)
+    v0 = b["v"] + 0.05 * torch.randn(1, 2, 4, generator=g, dtype=F64)
+    u = 0.1 * torch.randn(1, 1, 4, generator=g, dtype=F64)
+    for point, at in (("landing", v0), ("midpoint", (v0 + u) / 2)):
+        step = _quad_learner(fine_point=point).fine_step(b, v0, u)
+        ref = (quad_jacobian(lr.E, b["M"], at - b["v"]) @ (u - v0).unsqueeze(-1)).squeeze(-1)
+        torch.testing.assert_close(step, ref, rtol=0, atol=1e-12)
+    R = torch.randn(1, 2, 14, 14, generator=g, dtype=F64)
+    b.update(R=R @ R.transpose(-1, -2), Q=torch.randn(1, 2, 6, 14, generator=g, dtype=F64))
+    delta = torch.zeros(1, 2, 4, dtype=F64)
+    delta[0, 1] = 0.03 * torch.randn(4, generator=g, dtype=F64)
+    h_sub = torch.tensor([[1e-12, 1.0]], dtype=F64)  # Eq. (22) moved slot 1 only
+    ref = shift_quadratic(lr.E, b["R"], b["Q"], b["M"], delta)
+    fast = dict(b)
+    lr._recentre(fast, delta, h_sub)
+    for k, r in zip(("R", "Q", "M"), ref):
+        torch.testing.assert_close(fast[k], r, rtol=0, atol=1e-12)
+    assert torch.equal(fast["A"], fast["M"][..., :4]) and torch.equal(fast["R"][0, 0], b["R"][0, 0])

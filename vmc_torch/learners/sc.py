@@ -60,6 +60,7 @@ JACOBIAN_RULES = ("rls", "eq26")
 # the landing v0, or midway to the target (v0 + u) / 2, where it is the model's own secant
 # g(u) - g(v0) = J((v0 + u) / 2) (u - v0), exact for a quadratic
 FINE_POINTS = ("anchor", "landing", "midpoint")
+ONE_MOVED_SIGMA = 0.155  # sigma_sub up to this: exp(-1 / (2 sigma^2)) < 1e-9, so Eq. (22) moves beta alone
 QUAD_SCALE = 0.1  # quadratic: the products d_i d_j are divided by this (normalised px, ~a neuron's cell,
 # ~14 px) so the quadratic features are as large as dv and ridge_quad reads in the units of ridge
 
@@ -76,14 +77,19 @@ def quad_index(device=None, dtype=None) -> torch.Tensor:
 
 def quad_features(E: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
     """[d, phi(d) / QUAD_SCALE]: d [..., 4] -> [..., 14] (a pair's features are f(d_b) - f(d_a))."""
-    phi = 0.5 * torch.einsum("pkm,...k,...m->...p", E, d, d)
-    return torch.cat([d, phi / QUAD_SCALE], dim=-1)
+    outer = (d.unsqueeze(-1) * d.unsqueeze(-2)).flatten(-2)  # [..., 16]
+    phi = outer @ E.flatten(1).T  # [..., 10]: sum_km E_pkm d_k d_m (a matmul: few small ops per step)
+    return torch.cat([d, phi * (0.5 / QUAD_SCALE)], dim=-1)
+
+
+def quad_dphi(E: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+    """dphi/dd / QUAD_SCALE at d [..., 4] -> [..., 10, 4] (E_pkm d_m, E symmetric in k, m)."""
+    return (d @ E.flatten(0, 1).T).unflatten(-1, (10, 4)) / QUAD_SCALE
 
 
 def quad_jacobian(E: torch.Tensor, M: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
     """dtheta/dv of theta = M f(d) at d [..., 4]: M [..., 6, 14] -> [..., 6, 4] (A + H d)."""
-    dphi = torch.einsum("pkm,...m->...pk", E, d) / QUAD_SCALE  # [..., 10, 4]
-    return M[..., :4] + M[..., 4:] @ dphi
+    return M[..., :4] + M[..., 4:] @ quad_dphi(E, d)
 
 
 def shift_quadratic(E: torch.Tensor, R: torch.Tensor, Q: torch.Tensor, M: torch.Tensor, delta: torch.Tensor):
@@ -91,7 +97,7 @@ def shift_quadratic(E: torch.Tensor, R: torch.Tensor, Q: torch.Tensor, M: torch.
     features are f = T f', T = [[I, 0], [B, I]], B = dphi/dd at delta (/ QUAD_SCALE), so the same
     pairs give R' = T^-1 R T^-T, Q' = Q T^-T and M' = M T (exact: the fit is unchanged).
     R [..., 14, 14], Q, M [..., 6, 14] -> (R', Q', M')."""
-    B = torch.einsum("pkm,...k->...pm", E, delta) / QUAD_SCALE  # [..., 10, 4]
+    B = quad_dphi(E, delta)  # [..., 10, 4]
     T = torch.eye(14, device=R.device, dtype=R.dtype).expand(*B.shape[:-2], 14, 14).clone()
     T_inv = T.clone()
     T[..., 4:, :4] = B
@@ -296,10 +302,22 @@ class RedundantSOM(SubclusterSOM):
         v, _ = plant.observe(bank["theta"])
         v = torch.where(moved.unsqueeze(-1), v, bank["v"])
         if self.quadratic:  # the model is around the anchor: re-centre it where the anchor moved
-            bank["R"], bank["Q"], bank["M"] = shift_quadratic(self.E, bank["R"], bank["Q"], bank["M"], v - bank["v"])
-            bank["A"] = bank["M"][..., :4]
+            self._recentre(bank, v - bank["v"], h_sub)
         bank["v"] = v
         return moved.sum(-1).to(self.dtype)
+
+    def _recentre(self, bank, delta, h_sub) -> None:
+        """shift_quadratic on the slots whose anchor moved by delta [S, C, 4] (0 elsewhere). With
+        sigma_sub <= ONE_MOVED_SIGMA only Eq. (22)'s beta (the argmax of h_sub) can move, so only that
+        slot is shifted: the same result, without 14 x 14 products over every slot of the window."""
+        if self.sigma_sub > ONE_MOVED_SIGMA:
+            bank["R"], bank["Q"], bank["M"] = shift_quadratic(self.E, bank["R"], bank["Q"], bank["M"], delta)
+        else:
+            s, j = self.seeds, h_sub.argmax(-1)  # [S]: delta is 0 there too where nothing moved
+            R, Q, M = shift_quadratic(self.E, bank["R"][s, j], bank["Q"][s, j], bank["M"][s, j], delta[s, j])
+            bank["R"], bank["Q"], bank["M"] = (bank["R"].index_put((s, j), R), bank["Q"].index_put((s, j), Q),
+                                               bank["M"].index_put((s, j), M))
+        bank["A"] = bank["M"][..., :4]
 
     def coarse_anchor(self, bank, mu) -> torch.Tensor:
         return bank["v"] if self.anchor else super().coarse_anchor(bank, mu)
@@ -309,11 +327,14 @@ class RedundantSOM(SubclusterSOM):
             return super().coarse_offset(bank, mu, u)
         return _mv(bank["M"], quad_features(self.E, u - bank["v"]))
 
-    def fine_map(self, bank, v0, u) -> torch.Tensor:
+    def fine_step(self, bank, v0, u) -> torch.Tensor:
         if not self.quadratic or self.fine_point == "anchor":
-            return bank["A"]
-        at = (v0 + u) / 2 if self.fine_point == "midpoint" else v0
-        return quad_jacobian(self.E, bank["M"], at - bank["v"])
+            return super().fine_step(bank, v0, u)
+        e = u - v0
+        at = v0 + e / 2 if self.fine_point == "midpoint" else v0
+        # J(at) e = M [e, dphi(at) e]: dphi(at) e = sum_km E_pkm e_k at_m (vectors, not the 6 x 4 J)
+        bilinear = (e.unsqueeze(-1) * (at - bank["v"]).unsqueeze(-2)).flatten(-2) @ self.E.flatten(1).T
+        return _mv(bank["M"], torch.cat([e, bilinear / QUAD_SCALE], dim=-1))
 
     def fine_excitation(self, streams) -> torch.Tensor | float:
         explore = streams.get("explore")
@@ -370,8 +391,13 @@ class RedundantSOM(SubclusterSOM):
         bank[kR] = torch.where(m, R_new, R)
         bank[kQ] = torch.where(m, Q_new, Q)
         # Q R^-1 (R symmetric); solve_ex: R is invertible by construction (ridge), and the error
-        # check of solve is a host sync (an effectful op torch.compile cannot cache)
-        A_new = torch.linalg.solve_ex(bank[kR], bank[kQ].transpose(-1, -2))[0].transpose(-1, -2)
+        # check of solve is a host sync (an effectful op torch.compile cannot cache); the 14 x 14
+        # R (quadratic) by Cholesky, R being positive definite (a third faster than LU on CPU)
+        if R.shape[-1] > 4:
+            L = torch.linalg.cholesky_ex(bank[kR])[0]
+            A_new = torch.cholesky_solve(bank[kQ].transpose(-1, -2), L).transpose(-1, -2)
+        else:
+            A_new = torch.linalg.solve_ex(bank[kR], bank[kQ].transpose(-1, -2))[0].transpose(-1, -2)
         bank[kA] = torch.where(m, A_new, bank[kA])
 
     # ------------------------------------------------------------------ online learning

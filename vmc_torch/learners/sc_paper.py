@@ -152,8 +152,7 @@ class SubclusterSOM(Learner):
         theta0, _ = plant.command(bank["theta"] + self.coarse_offset(bank, mu, u_t.unsqueeze(1)))
         v0, _ = plant.observe(theta0)
         # step 6: fine movements, Eq. (24)
-        theta1, _ = plant.command(theta0 + _mv(self.fine_map(bank, v0, u_t.unsqueeze(1)), u_t.unsqueeze(1) - v0)
-                                  + self.fine_excitation(streams))
+        theta1, _ = plant.command(theta0 + self.fine_step(bank, v0, u_t.unsqueeze(1)) + self.fine_excitation(streams))
         v1, x1 = plant.observe(theta1)
         # step 7: the Jacobians
         self.learn_jacobians(bank, live, u_t, theta0, v0, theta1, v1, lr)
@@ -190,10 +189,9 @@ class SubclusterSOM(Learner):
         """The training coarse move of Eq. (23) from each centre: A (u - anchor), u [S, 1, 4] -> [S, C, 6]."""
         return _mv(bank["A"], u - self.coarse_anchor(bank, mu))
 
-    def fine_map(self, bank, v0, u) -> torch.Tensor:
-        """The map of the training fine move Eq. (24) from the landings v0 [S, C, 4] to u [S, 1, 4]:
-        A [S, C, 6, 4]."""
-        return bank["A"]
+    def fine_step(self, bank, v0, u) -> torch.Tensor:
+        """The training fine move Eq. (24) from the landings v0 [S, C, 4] to u [S, 1, 4]: A (u - v0) [S, C, 6]."""
+        return _mv(bank["A"], u - v0)
 
     def fine_excitation(self, streams) -> torch.Tensor | float:
         """Added to the training fine move of Eq. (24); §4.2: nothing."""
