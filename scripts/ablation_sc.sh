@@ -10,8 +10,9 @@ train() { name=$1; shift; python -m vmc_torch.train n_seeds=2 eval.n_test=5000 l
 evaluate() { name=$1; shift; python -m vmc_torch.evaluate checkpoint=$out/all/checkpoint.safetensors n_test=5000 \
   hydra.run.dir=$out/$name "$@"; }
 train all model=sc
-train no_anchor model=sc model.anchor=false
-train eq26 model=sc model.jacobian=eq26
+train no_anchor model=sc model.anchor=false model.quadratic=false
+train eq26 model=sc model.jacobian=eq26 model.quadratic=false
+train linear model=sc model.quadratic=false
 train no_explore model=sc model.explore=0
 train sigma15 model=sc 'model.sigma=[3.0,1.5]'
 train sc_paper model=sc_paper

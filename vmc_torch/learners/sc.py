@@ -116,13 +116,13 @@ class SCOptions(SubclusterOptions):
     forget: float = 0.9  # RLS forgetting factor
     ridge: float = 1e-4  # RLS ridge (normalised px^2)
     explore: float = 0.05  # Eq. (24): std of the joint perturbation on training fine moves (normalised)
-    quadratic: bool = False  # Eqs. (23), (26): a second-order local inverse theta^j + A d + H[d, d] / 2 by RLS (module docstring)
-    ridge_quad: float = 1e-3  # ... RLS ridge on its quadratic coefficients (features scaled by QUAD_SCALE)
+    quadratic: bool = True  # Eqs. (23), (26): a second-order local inverse theta^j + A d + H[d, d] / 2 by RLS (module docstring)
+    ridge_quad: float = 1.0  # ... RLS ridge on its quadratic coefficients (features scaled by QUAD_SCALE)
     fine_point: str = field(default="landing", metadata=TEST_TIME)  # ... where Eq. (28)'s first fine step (and the training fine move) takes its Jacobian: anchor | landing | midpoint
     coarse_pairs: bool = True  # RLS: A also learns from the coarse pair (anchor -> landing), not only the fine one
     fine_jacobian: bool = False  # a second RLS Jacobian A_f per sub-cluster from the fine pairs only, for the fine steps
     forget_fine: float = 0.0  # ... its forgetting factor (0: forget)
-    track_error: float = 0.0  # rate of each sub-cluster's running mean coarse image error on training targets (0: off)
+    track_error: float = 0.2  # rate of each sub-cluster's running mean coarse image error on training targets (0: off)
     online_anchor_eta: float = 0.5  # online learning: anchors learn the plant's bias from coarse errors (0: off)
     online_anchor_sigma: float = 1.5  # ... over the lattice neighbours, exp(-d^2 / sigma^2)
     min_moves: int = field(default=50, metadata=TEST_TIME)  # A trained on fewer displacement pairs does not compete
@@ -130,7 +130,7 @@ class SCOptions(SubclusterOptions):
     max_cond_ratio: float = field(default=2.0, metadata=TEST_TIME)  # only cond(A) <= ratio x the neuron's best competes (0: off)
     branch_anchor: float = field(default=0.0, metadata=TEST_TIME)  # coarse move from the nearest anchor of the chosen branch among the winner's lattice neighbours (joint tolerance; 0: off)
     branch_pool: int = field(default=64, metadata=TEST_TIME)  # ... among this many anchors nearest the target
-    max_error_ratio: float = field(default=0.0, metadata=TEST_TIME)  # with track_error: only err <= ratio x the neuron's best compete (0: off)
+    max_error_ratio: float = field(default=1.5, metadata=TEST_TIME)  # with track_error: only err <= ratio x the neuron's best compete (0: off)
     limit_aware: bool = field(default=True, metadata=TEST_TIME)  # keep every output inside the limits
     backtracks: int = field(default=3, metadata=TEST_TIME)  # halvings of a fine step that made the error worse
     broyden: bool = field(default=True, metadata=TEST_TIME)  # each reach refines its own A (secant)
