@@ -122,3 +122,21 @@ def test_compile_auto_compiles_long_runs_only(monkeypatch):
     assert not compiled.resolve_compile("auto", "cpu", 10 * n)
     with pytest.raises(ConfigError, match=r"^compile must be one of true \| false \| auto, got 'maybe'$"):
         compiled.resolve_compile("maybe", "cpu", n)
+
+
+@pytest.mark.skipif(compile_support("cpu") is not None, reason=f"inductor cannot compile here: {compile_support('cpu')}")
+def test_sharded_compiled_run_after_the_parent_compiled(tmp_path):
+    """Forked shard workers compile in process: inductor's pool of compile subprocesses, inherited
+    from a parent that has compiled already, used to hang them (a fresh process, with a timeout)."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "run.py"
+    script.write_text(
+        "from vmc_torch import pipeline\nfrom vmc_torch.plant import Plant\np = Plant.default()\n"
+        "pipeline.train(p, {'name': 'ksom', 'lattice': [3, 3, 3]}, [0], 200, compile='true')\n"
+        "out = pipeline.train(p, {'name': 'ksom', 'lattice': [3, 3, 3]}, [0, 1, 2, 3], 200, workers=2, compile='true')\n"
+        "print('compiled', out.compiled, out.learner.n_seeds)\n")
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip().splitlines()[-1] == "compiled True 4"

@@ -21,7 +21,7 @@ import torch
 from . import checkpoint
 from .errors import CheckpointError, ConfigError
 from .learners import LEARNERS, Learner, UnitPlant, build_learner, get_learner
-from .learners.compiled import resolve_compile
+from .learners.compiled import compile_in_process, resolve_compile
 from .metrics import criterion_report
 from .plant import Plant
 from .tasks import isolated_targets, run_isolated
@@ -147,6 +147,8 @@ def _train_shard(seeds, progress):
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)
     a = _FORKED
+    if a["compile"]:
+        compile_in_process()
     out = _train_batch(a["plant"], a["model"], seeds, a["n_train"], a["noise_seed"], a["log_dir"], a["log_every"],
                        progress, a["compile"])
     return ({k: v.cpu() for k, v in out.learner.state_dict().items()}, out.learner.robot_moves_per_sample.cpu(),

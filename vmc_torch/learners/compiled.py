@@ -74,8 +74,22 @@ def compile_support(device) -> Optional[str]:
     return f"torch.compile is not set up for device type {dev.type!r} here"
 
 
+def compile_in_process() -> None:
+    """For a forked worker: inductor compiles in this process instead of through its pool of
+    compile subprocesses, which a fork inherits broken from a parent that already compiled (the
+    worker then waits on it forever)."""
+    import torch._inductor.config as iconf
+
+    iconf.compile_threads = 1
+
+
 def _configure() -> None:
+    import warnings
+
     import torch._dynamo.config as dconf
+
+    # torch 2.13's own inductor lowering calls a deprecated helper of its own (not our code)
+    warnings.filterwarnings("ignore", message=r"`torch\._prims_common\.check` is deprecated", category=FutureWarning)
 
     for name in ("recompile_limit", "cache_size_limit"):
         if hasattr(dconf, name) and getattr(dconf, name) < RECOMPILE_LIMIT:
