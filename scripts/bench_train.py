@@ -121,7 +121,7 @@ def time_evaluation(dev: str, n_train: int, n_test: int, workers: int) -> str:
     sync = torch.cuda.synchronize if dev.startswith("cuda") else (lambda: None)
     torch.set_num_threads(os.cpu_count() or 1)  # as the entry points (threads=0) for more than 2 seeds
     t0 = time.perf_counter()
-    pipeline.evaluate_isolated(out.learner, plant, n_test, ["la", "ma", "mc"], 5)
+    pipeline.evaluate_isolated(out.learner, plant, n_test, ["la", "ma", "mc"], 5, workers=workers)
     sync()
     isolated = time.perf_counter() - t0
     x = ellipse_points().to(device=plant.device, dtype=plant.dtype)

@@ -492,6 +492,19 @@ def test_compact_drops_empty_slots_and_answers_the_same(plant, trained):
         assert torch.equal(a.theta, b.theta) and torch.equal(a.v, b.v)
 
 
+def test_isolated_evaluation_sharded_over_processes_is_identical(plant, trained):
+    """pipeline.evaluate_isolated(workers=2) (two forked processes, a shard of the seeds each)
+    gives every error tensor of the one-process run, bit for bit, seeds in order."""
+    from vmc_torch import pipeline
+
+    lr = trained[0].replicate(2)
+    lr.state["theta"][1] = lr.state["theta"][1] + 0.01  # the second network differs from the first
+    one = pipeline.evaluate_isolated(lr, plant, 64, ["la", "mc"], 2, workers=1)
+    two = pipeline.evaluate_isolated(lr, plant, 64, ["la", "mc"], 2, workers=2)
+    assert one.keys() == two.keys() and all(torch.equal(one[c][k], two[c][k]) for c in one for k in one[c])
+    assert not torch.equal(one["la"]["cartesian_mm"][:, 0], one["la"]["cartesian_mm"][:, 1])
+
+
 def test_reach_limit_aware_stays_inside(plant, trained):
     lr, u = trained
     up = UnitPlant(plant, limiter=True)

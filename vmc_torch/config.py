@@ -171,6 +171,7 @@ class EvaluateApp:
     device: str = "cpu"
     dtype: str = "float32"
     threads: int = 1  # torch CPU threads
+    workers: int = 0  # isolated task on a CPU: processes, each a shard of the seeds; 0 = auto (one per core for > 2 seeds)
     deploy: str = "none"  # none: the plant it was trained on | imperfect: a seeded true plant with lab errors
     imperfect: ImperfectConf = field(default_factory=ImperfectConf)
 
@@ -244,6 +245,7 @@ def validate_evaluate_app(cfg) -> None:
     check_positive("n_test", cfg.n_test)
     check_positive("chunk", cfg.chunk)
     check_positive("threads", cfg.threads)
+    check_positive("workers", cfg.workers, minimum=0)  # 0: auto
     if cfg.task.n_points is not None:
         check_positive("task.n_points", cfg.task.n_points, minimum=2)
     if not cfg.sigma > 0:

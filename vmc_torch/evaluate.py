@@ -109,7 +109,8 @@ def main(cfg) -> None:
     report = {}
     if name == "isolated":
         errors = pipeline.evaluate_isolated(learner, plant, cfg.n_test, criteria, cfg.fine_steps, cfg.seed, cfg.chunk,
-                                            limiter=limiter, noise_seed=cfg.seed, normaliser=trained_on.normaliser)
+                                            limiter=limiter, noise_seed=cfg.seed, normaliser=trained_on.normaliser,
+                                            workers=cfg.workers)
         report = pipeline.reports(errors, cfg.report_step)
     else:
         report, extra_results = run_trajectory(cfg, learner, uplant, plant, meta, criteria, run_dir)

@@ -22,7 +22,7 @@ from . import checkpoint
 from .errors import CheckpointError, ConfigError
 from .learners import LEARNERS, Learner, UnitPlant, build_learner, get_learner
 from .learners.compiled import compile_in_process, resolve_compile
-from .metrics import criterion_report
+from .metrics import TARGET_DIM, criterion_report
 from .plant import Plant
 from .tasks import isolated_targets, run_isolated
 
@@ -251,16 +251,42 @@ def load(path, device="cpu", dtype=torch.float32, reach: Optional[Mapping] = Non
 # ------------------------------------------------------------------------------------ evaluation
 def evaluate_isolated(learner: Learner, plant: Plant, n_test: int, criteria: Sequence, fine_steps: int,
                       seed: int = 12345, chunk: int = 8192, limiter: Optional[bool] = None,
-                      noise_seed: Optional[int] = None, normaliser=None) -> Dict[str, Dict[str, torch.Tensor]]:
+                      noise_seed: Optional[int] = None, normaliser=None,
+                      workers: int = 1) -> Dict[str, Dict[str, torch.Tensor]]:
     """§5.3.1: n_test random reachable targets of `plant` (the same for every seed: `seed`), every
     criterion, coarse + fine_steps fine moves -> {criterion: reach_errors dict of [k+1, S, T]}.
-    normaliser: the network's units when `plant` is not the one it was trained on (deployment)."""
+    normaliser: the network's units when `plant` is not the one it was trained on (deployment).
+    workers: CPU processes that each reach with a shard of the seeds, one torch thread each (0 =
+    auto, as training: one per core for more than 2 seeds; the same answers, the seeds being
+    independent); one process where the plant draws sensor noise (one stream for the batch)."""
     g = torch.Generator(device=plant.device).manual_seed(seed)
     targets = isolated_targets(plant, n_test, g)
     noise = None if noise_seed is None else torch.Generator(device=plant.device).manual_seed(noise_seed)
     uplant = UnitPlant(plant, limiter=learner.limiter if limiter is None else limiter, generator=noise,
                        normaliser=normaliser)
-    return run_isolated(learner, uplant, targets, list(criteria), fine_steps, chunk)
+    S = learner.n_seeds
+    draws_noise = noise is not None and getattr(getattr(plant, "noise", None), "std_px", 0) > 0
+    shards = [list(range(S))] if draws_noise or learner.model_based else shard_seeds(range(S), workers, plant.device)
+    if len(shards) == 1:
+        return run_isolated(learner, uplant, targets, list(criteria), fine_steps, chunk)
+    _FORKED.update(eval=(learner, uplant, targets, list(criteria), fine_steps, chunk, S))
+    try:  # fork: the workers share the learner and plant as they are
+        with multiprocessing.get_context("fork").Pool(len(shards)) as pool:
+            parts = pool.map(_evaluate_shard, shards)
+    finally:
+        _FORKED.clear()
+    return {c: {k: torch.cat([p[c][k] for p in parts], dim=TARGET_DIM[k] - 1) for k in parts[0][c]} for c in parts[0]}
+
+
+def _evaluate_shard(index):
+    """A worker process: run_isolated for the seeds `index`, with as many targets per chunk as the
+    whole batch would have, one torch thread."""
+    torch.set_num_threads(1)
+    torch.set_flush_denormal(True)
+    learner, uplant, targets, criteria, fine_steps, chunk, S = _FORKED["eval"]
+    errors = run_isolated(learner.select_seeds(index), uplant, targets, criteria, fine_steps,
+                          max(1, chunk * len(index) // S))
+    return {c: {k: v.cpu() for k, v in e.items()} for c, e in errors.items()}
 
 
 def reports(errors: Mapping[str, Mapping[str, torch.Tensor]], report_step: int) -> Dict[str, Dict]:

@@ -44,7 +44,8 @@ def main(cfg) -> None:
 
     t0 = time.perf_counter()
     ev = cfg.eval
-    errors = pipeline.evaluate_isolated(learner, plant, ev.n_test, list(ev.criteria), ev.fine_steps, ev.seed, ev.chunk)
+    errors = pipeline.evaluate_isolated(learner, plant, ev.n_test, list(ev.criteria), ev.fine_steps, ev.seed, ev.chunk,
+                                        workers=cfg.workers)
     report = pipeline.reports(errors, ev.report_step)
     eval_seconds = time.perf_counter() - t0
 

@@ -147,6 +147,11 @@ class Learner:
         """The options that may change on a trained network (evaluate's reach.<option>)."""
         return [f.name for f in fields(cls.Options) if f.metadata.get("test_time")]
 
+    def select_seeds(self, index) -> "Learner":
+        """A learner of the networks `index` (positions on the seed axis), copied, same options."""
+        index = list(index)
+        return self._copy(len(index), {k: v[index] for k, v in self.state.items()})
+
     def with_options(self, **changes) -> "Learner":
         """A learner with a copy of this one's state and some options changed."""
         return self._copy(self.n_seeds, self.state, **changes)
