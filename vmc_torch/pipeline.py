@@ -108,8 +108,8 @@ def train(plant: Plant, model: Mapping, seeds: Sequence[int], n_train: int, *, n
 
 
 def shard_seeds(seeds: Sequence[int], workers: int, device) -> List[List[int]]:
-    """The seeds each training process takes: all in one pass, or on a CPU with more than 2 seeds
-    one contiguous shard per core (`workers`, 0 = auto; a torch step on small tensors uses one core)."""
+    """The seeds each process takes (training, isolated evaluation): all in one pass, or on a CPU
+    with more than 2 seeds one contiguous shard per core (`workers`, 0 = auto; a torch step on small tensors uses one core)."""
     seeds = list(seeds)
     S = len(seeds)
     n = workers or (min(os.cpu_count() or 1, S) if S > 2 else 1)

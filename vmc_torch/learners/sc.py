@@ -345,13 +345,13 @@ class RedundantSOM(SubclusterSOM):
             super().learn_jacobians(bank, live, u_t, theta0, v0, theta1, v1, lr)
             bank["pairs"] = bank["pairs"] + live
             return
+        if self.track_error > 0:  # (before the pair count below grows: its first value at once)
+            self._track_error(bank, live, u_t, v0)
         if self.quadratic:
-            self._learn_quadratic(bank, live, u_t, theta0, v0, theta1, v1)
+            self._learn_quadratic(bank, live, theta0, v0, theta1, v1)
             return
         # the displacement pairs of this step's moves: coarse (from the anchor) and fine
         pairs = [(theta1 - theta0, v1 - v0)]
-        if self.track_error > 0:
-            self._track_error(bank, live, u_t, v0)
         if self.fine_jacobian:
             self._rls(bank, live, "Af", "Rf", "Qf", pairs, self.forget_fine or self.forget)
         if self.anchor and self.coarse_pairs:
@@ -365,11 +365,9 @@ class RedundantSOM(SubclusterSOM):
         upd = torch.where(bank["pairs"] > 0, torch.lerp(bank["err"], e, self.track_error), e)
         bank["err"] = torch.where(live, upd, bank["err"])
 
-    def _learn_quadratic(self, bank, live, u_t, theta0, v0, theta1, v1) -> None:
+    def _learn_quadratic(self, bank, live, theta0, v0, theta1, v1) -> None:
         """quadratic: the RLS of M over the pair features f(d_b) - f(d_a) (d = v - v^j) of the fine
         pair and (coarse_pairs) the coarse pair from the anchor (f(0) = 0); A = M[..., :4]."""
-        if self.track_error > 0:
-            self._track_error(bank, live, u_t, v0)
         f0 = quad_features(self.E, v0 - bank["v"])
         pairs = [(theta1 - theta0, quad_features(self.E, v1 - bank["v"]) - f0)]
         if self.coarse_pairs:
