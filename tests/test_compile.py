@@ -11,6 +11,7 @@ import torch
 
 from vmc_torch.learners import UnitPlant, build_learner
 from vmc_torch.learners.compiled import StepRunner, compile_support
+from vmc_torch.linalg import UNROLL_MIN_BATCH, register_compile_ops
 from vmc_torch.pipeline import make_training_data, seed_generators
 from vmc_torch.plant import Plant
 
@@ -55,16 +56,50 @@ def _assert_close(a, b, tol=1e-5):
             assert torch.equal(a[k], b[k]), k
 
 
+def _assert_within_rounding(ref, got, perturbed):
+    """got may differ from ref by no more than 100x what a 1e-15 relative change of the inputs does
+    (perturbed: the eager state from those inputs), and 1e-5 at least."""
+    assert ref.keys() == got.keys()
+    for k, r in ref.items():
+        if r.is_floating_point():
+            rounding = (r - perturbed[k]).abs().max().item()
+            err = (r - got[k]).abs().max().item()
+            assert err <= max(1e-5, 100 * rounding), f"{k}: compiled and eager differ by {err:.3g} (rounding: {rounding:.3g})"
+        else:
+            assert torch.equal(r, got[k]), k
+
+
 @pytest.mark.parametrize("name", LEARNERS)
 def test_step_is_one_graph_and_matches_eager(plant64, name):
-    """fullgraph=True raises on any graph break; 200 steps (several chunks and windows) agree."""
+    """fullgraph=True raises on any graph break; 200 steps (several chunks and windows) agree: to
+    1e-5, and for sc (whose compiled RLS solve is written out, vmc_torch.linalg, and whose
+    quadratic RLS amplifies rounding, see below) to the rounding of its inputs."""
     torch._dynamo.reset()
     lr_e, up, U, TH, st = _setup(plant64, name)
     ref = _train(lr_e, up, U, TH, st, lr_e.step)
     lr_c, up, U, TH, st = _setup(plant64, name)
     compiled = torch.compile(lr_c.step, fullgraph=True, dynamic=False, backend="aot_eager")
     got = _train(lr_c, up, U, TH, st, compiled)
-    _assert_close(ref, got)
+    if name != "sc":
+        _assert_close(ref, got)
+        return
+    lr_p, up, U, TH, st = _setup(plant64, name)
+    _assert_within_rounding(ref, got, _train(lr_p, up, U * (1 + 1e-15), TH, st, lr_p.step))
+
+
+def test_sc_step_with_the_written_out_solve_matches_eager(plant64):
+    """8 seeds x a 16-slot window reach UNROLL_MIN_BATCH: the compiled step solves the RLS with
+    vmc_torch.linalg's written-out Cholesky and still trains to the eager state (to rounding)."""
+    torch._dynamo.reset()
+    register_compile_ops()
+    lr_e, up, U, TH, st = _setup(plant64, "sc", S=8)
+    ref = _train(lr_e, up, U, TH, st, lr_e.step)
+    assert lr_e.n_seeds * lr_e.slots >= UNROLL_MIN_BATCH
+    lr_c, up, U, TH, st = _setup(plant64, "sc", S=8)
+    got = _train(lr_c, up, U, TH, st, torch.compile(lr_c.step, fullgraph=True, dynamic=False, backend="aot_eager"))
+    lr_p, up, U, TH, st = _setup(plant64, "sc", S=8)
+    _assert_within_rounding(ref, got, _train(lr_p, up, U * (1 + 1e-15), TH, st, lr_p.step))
+    assert any((ref[k] != got[k]).any() for k in ("A", "M")), "the compiled step solved as LAPACK does, bit for bit"
 
 
 @pytest.mark.skipif(compile_support("cpu") is not None, reason=f"inductor cannot compile here: {compile_support('cpu')}")
@@ -87,14 +122,7 @@ def test_fit_compiled_with_inductor_matches_eager(plant64, options):
         return
     lr_p, up, U, TH, st = _setup(plant64, "sc", **options)
     lr_p.fit(U * (1 + 1e-15), TH, up, streams=st)
-    assert lr_e.state.keys() == lr_c.state.keys()
-    for k, ref in lr_e.state.items():
-        if ref.is_floating_point():
-            rounding = (ref - lr_p.state[k]).abs().max().item()
-            err = (ref - lr_c.state[k]).abs().max().item()
-            assert err <= max(1e-5, 100 * rounding), f"{k}: compiled and eager differ by {err:.3g} (rounding: {rounding:.3g})"
-        else:
-            assert torch.equal(ref, lr_c.state[k]), k
+    _assert_within_rounding(lr_e.state, lr_c.state, lr_p.state)
 
 
 def test_step_runner_falls_back_without_a_compiler(monkeypatch, capsys):

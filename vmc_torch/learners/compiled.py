@@ -88,6 +88,10 @@ def _configure() -> None:
 
     import torch._dynamo.config as dconf
 
+    from ..linalg import register_compile_ops
+
+    register_compile_ops()
+
     # torch 2.13's own inductor lowering calls a deprecated helper of its own (not our code)
     warnings.filterwarnings("ignore", message=r"`torch\._prims_common\.check` is deprecated", category=FutureWarning)
 

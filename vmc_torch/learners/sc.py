@@ -50,6 +50,7 @@ import torch
 
 from ..criteria import Candidates, choose
 from ..errors import ConfigError
+from ..linalg import solve_spd_right
 from .base import TEST_TIME, UnitPlant
 from .reach import (Backtrack, Broyden, LandingJacobian, LimitAware, Probe, Restarts, StallWatch, free_step,
                     step_into_limits)
@@ -388,15 +389,8 @@ class RedundantSOM(SubclusterSOM):
             Q_new = Q_new + dtheta.unsqueeze(-1) * dv.unsqueeze(-2)
         bank[kR] = torch.where(m, R_new, R)
         bank[kQ] = torch.where(m, Q_new, Q)
-        # Q R^-1 (R symmetric); solve_ex: R is invertible by construction (ridge), and the error
-        # check of solve is a host sync (an effectful op torch.compile cannot cache); the 14 x 14
-        # R (quadratic) by Cholesky, R being positive definite (a third faster than LU on CPU)
-        if R.shape[-1] > 4:
-            L = torch.linalg.cholesky_ex(bank[kR])[0]
-            A_new = torch.cholesky_solve(bank[kQ].transpose(-1, -2), L).transpose(-1, -2)
-        else:
-            A_new = torch.linalg.solve_ex(bank[kR], bank[kQ].transpose(-1, -2))[0].transpose(-1, -2)
-        bank[kA] = torch.where(m, A_new, bank[kA])
+        # Q R^-1: R is positive definite by construction (ridge); compiled, written out (linalg)
+        bank[kA] = torch.where(m, solve_spd_right(bank[kR], bank[kQ]), bank[kA])
 
     # ------------------------------------------------------------------ online learning
     @torch.no_grad()

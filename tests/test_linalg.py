@@ -1,0 +1,50 @@
+"""vmc_torch.linalg: the written-out SPD solve equals LAPACK's, eagerly and compiled."""
+import pytest
+import torch
+
+from vmc_torch.learners.compiled import compile_support
+from vmc_torch.linalg import UNROLL_MIN_BATCH, register_compile_ops, solve_spd_right, solve_spd_right_unrolled
+
+
+def _spd(*lead, F=14, k=6, seed=0, dtype=torch.float64):
+    g = torch.Generator().manual_seed(seed)
+    X = torch.randn(*lead, 3 * F, F, generator=g, dtype=dtype)
+    R = X.transpose(-1, -2) @ X / (3 * F) + 1e-3 * torch.eye(F, dtype=dtype)
+    return R, torch.randn(*lead, k, F, generator=g, dtype=dtype)
+
+
+@pytest.mark.parametrize("F", [1, 4, 14])
+def test_unrolled_solve_equals_the_definition(F):
+    """A R = Q to rounding, and the same A as LAPACK's solve, for a batch [3, 5] of SPD R."""
+    R, Q = _spd(3, 5, F=F)
+    A = solve_spd_right_unrolled(R, Q)
+    assert A.shape == Q.shape
+    assert (A @ R - Q).abs().max() < 1e-10
+    ref = torch.linalg.solve(R, Q.transpose(-1, -2)).transpose(-1, -2)
+    assert (A - ref).abs().max() < 1e-10
+
+
+def test_unrolled_solve_hand_worked():
+    """R = [[4, 2], [2, 3]] = L L^T with L = [[2, 0], [1, sqrt 2]]; q = [2, 1] R gives a = [2, 1]."""
+    R = torch.tensor([[4.0, 2.0], [2.0, 3.0]], dtype=torch.float64)
+    Q = torch.tensor([[2.0, 1.0]], dtype=torch.float64) @ R
+    assert torch.allclose(solve_spd_right_unrolled(R, Q), torch.tensor([[2.0, 1.0]], dtype=torch.float64))
+
+
+def test_eager_solve_is_lapack():
+    """Eagerly solve_spd_right is LAPACK (bit for bit: results of earlier runs unchanged)."""
+    R, Q = _spd(4, F=14, dtype=torch.float32)
+    L = torch.linalg.cholesky(R)
+    assert torch.equal(solve_spd_right(R, Q), torch.cholesky_solve(Q.transpose(-1, -2), L).transpose(-1, -2))
+    R4, Q4 = _spd(4, F=4, dtype=torch.float32)
+    assert torch.equal(solve_spd_right(R4, Q4), torch.linalg.solve(R4, Q4.transpose(-1, -2)).transpose(-1, -2))
+
+
+@pytest.mark.skipif(compile_support("cpu") is not None, reason=f"inductor cannot compile here: {compile_support('cpu')}")
+def test_compiled_solve_matches_lapack():
+    """Compiled (inductor, one graph) the written-out solve agrees with LAPACK to float32 rounding."""
+    register_compile_ops()
+    R, Q = _spd(2, UNROLL_MIN_BATCH // 2, F=14, dtype=torch.float32)
+    got = torch.compile(solve_spd_right, fullgraph=True, dynamic=False)(R, Q)
+    ref = solve_spd_right(R, Q)
+    assert ((got - ref).abs().max() / ref.abs().max()) < 1e-5

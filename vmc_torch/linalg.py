@@ -1,0 +1,95 @@
+"""Small dense solves for the training step: A = Q R^-1 over a batch of small SPD matrices.
+
+Eagerly, LAPACK's batched Cholesky (potrf + potrs) is the fastest torch has. Compiled, LAPACK
+stays an opaque call that costs about 1.7 us per 14 x 14 matrix on this CPU (call overhead: the
+arithmetic is ~2,000 flops), 0.83 ms of sc's 2.2 ms step at 10 seeds x 48 slots; the same Cholesky
+written out column by column is ~300 pointwise ops over the batch that inductor fuses into one
+loop, vectorised across matrices (on a GPU one kernel, where cuSOLVER's batched small
+factorisations are launch-bound too). The two agree to float rounding (tests/test_linalg.py).
+"""
+from __future__ import annotations
+
+import torch
+
+# the written-out solve saves ~0.9 us a matrix a step but costs ~9 s more to compile a graph (sc,
+# this CPU): it pays for a shard of 10 seeds x 48 slots (0.4 ms a step), not for one seed's 48
+# matrices on a cold cache (2 s over 50,000 steps), so smaller batches stay with LAPACK
+UNROLL_MIN_BATCH = 128
+# Cholesky of a matrix that rounding made non-positive: the pivot is floored here instead of
+# becoming NaN (LAPACK would stop and leave garbage); an RLS R carries a ridge, so it never binds
+SPD_PIVOT_FLOOR = 1e-30
+
+
+def solve_spd_right(R: torch.Tensor, Q: torch.Tensor) -> torch.Tensor:
+    """A = Q R^-1 for R [..., F, F] symmetric positive definite, Q [..., k, F] -> A [..., k, F].
+
+    Under torch.compile and for at least UNROLL_MIN_BATCH matrices: `solve_spd_right_unrolled`;
+    otherwise LAPACK, by Cholesky above 4 x 4 (a third faster than LU at 14 x 14), by LU up to it
+    (as sc's linear RLS always solved)."""
+    if torch.compiler.is_compiling() and R.numel() // max(1, R.shape[-1] ** 2) >= UNROLL_MIN_BATCH:
+        return solve_spd_right_unrolled(R, Q)
+    # the _ex forms: no error check, which is a host sync (R is invertible by construction)
+    if R.shape[-1] > 4:
+        L = torch.linalg.cholesky_ex(R)[0]
+        return torch.cholesky_solve(Q.transpose(-1, -2), L).transpose(-1, -2)
+    return torch.linalg.solve_ex(R, Q.transpose(-1, -2))[0].transpose(-1, -2)
+
+
+def solve_spd_right_unrolled(R: torch.Tensor, Q: torch.Tensor) -> torch.Tensor:
+    """`solve_spd_right` written out: R = L L^T column by column, then L y = q and L^T a = y for
+    the k rows q of Q at once. Every op is pointwise over the batch, on a column [F, ...] or an
+    entry [...] (for a fixed, small F: F^2 / 2 column ops and k-vector ops, no loop over the batch)."""
+    F = R.shape[-1]
+    R, Q = _batch_inner(R), _batch_inner(Q)  # [F, F, ...], [k, F, ...]: each entry a contiguous [...]
+    below = torch.arange(F, device=R.device).view(F, *([1] * (R.dim() - 2)))  # row index of a column
+    L, inv_diag = [], []  # the columns of L, [F, ...] (0 above the diagonal); 1 / L[j, j], [...]
+    for j in range(F):  # column j: R[:, j] - sum_k<j L[:, k] L[j, k], over L[j, j]
+        s = R[:, j]
+        for k in range(j):
+            s = s - L[k] * L[k][j]
+        inv_diag.append(torch.rsqrt(s[j].clamp_min(SPD_PIVOT_FLOOR)))
+        L.append(torch.where(below >= j, s * inv_diag[j], 0.0))
+    y = []
+    for i in range(F):  # forward: L y = q (q = Q[:, i], the k rows at once: [k, ...])
+        s = Q[:, i]
+        for k in range(i):
+            s = s - L[k][i] * y[k]
+        y.append(s * inv_diag[i])
+    a = [None] * F
+    for i in reversed(range(F)):  # back: L^T a = y
+        s = y[i]
+        for k in range(i + 1, F):
+            s = s - L[i][k] * a[k]
+        a[i] = s * inv_diag[i]
+    return torch.stack(a, dim=1).movedim((0, 1), (-2, -1))  # [k, F, ...] -> [..., k, F]
+
+
+def _batch_inner(x: torch.Tensor) -> torch.Tensor:
+    """x [..., a, b] -> [a, b, ...] stored contiguously.  Compiled, a plain .contiguous() is a
+    pointwise copy that inductor inlines into its consumers (strided, scalar loads again); its
+    stride-order prim materialises the copy once."""
+    x = x.movedim((-2, -1), (0, 1))
+    if torch.compiler.is_compiling() and _prims_registered:
+        return torch.ops.prims.inductor_force_stride_order(x, _contiguous_strides(x.shape))
+    return x.contiguous()
+
+
+_prims_registered = False
+
+
+def register_compile_ops() -> None:
+    """Register inductor's prims (`_batch_inner`) before compiling (vmc_torch.learners.compiled
+    does): importing them costs ~1 s, so it is not done at import; without them a compiled solve
+    is right but slower."""
+    global _prims_registered
+    import torch._inductor.inductor_prims  # noqa: F401
+
+    _prims_registered = True
+
+
+def _contiguous_strides(shape) -> list:
+    strides, step = [], 1
+    for size in reversed(shape):
+        strides.append(step)
+        step *= size
+    return strides[::-1]
