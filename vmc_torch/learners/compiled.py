@@ -28,6 +28,9 @@ from ..errors import ConfigError
 # 2-core CPU and its codegen dominated.  Materialising after 4 ops compiles it in ~60 s, with
 # the same per-step time (measured, scripts/bench_train.py).
 INDUCTOR_OPTIONS = {"realize_opcount_threshold": 4}
+# on a CPU the graph's wrapper in C++, not Python: ~7 % off sc's step (10 seeds, measured; the
+# step calls ~40 kernels), ~6 s more to compile a graph (GPUs: left to inductor's defaults)
+CPU_OPTIONS = {"cpp_wrapper": True}
 RECOMPILE_LIMIT = 64  # shapes one step may be compiled for in a process (dynamo's default is 8)
 # compile=auto compiles runs of at least this many steps: a cold compile of sc's 4-6 shapes takes
 # ~40 s on this 2-core CPU and saves ~1 ms a step (README speed); shorter runs stay eager
@@ -122,7 +125,8 @@ class StepRunner:
                 (log or _warn)(f"compile=true: {why}; training runs the eager step")
             else:
                 _configure()
-                self.fn = torch.compile(step, fullgraph=True, dynamic=False, options=dict(INDUCTOR_OPTIONS))
+                options = {**INDUCTOR_OPTIONS, **(CPU_OPTIONS if torch.device(device).type == "cpu" else {})}
+                self.fn = torch.compile(step, fullgraph=True, dynamic=False, options=options)
                 self.compiled = True
         self._log = log or _warn
 
