@@ -14,6 +14,7 @@ CUDA) it says so in one line and runs the eager step.
 from __future__ import annotations
 
 import importlib
+import logging
 import sys
 import time
 from typing import Callable, Dict, Hashable, Optional
@@ -32,8 +33,10 @@ INDUCTOR_OPTIONS = {"realize_opcount_threshold": 4}
 # step calls ~40 kernels), ~6 s more to compile a graph (GPUs: left to inductor's defaults)
 CPU_OPTIONS = {"cpp_wrapper": True}
 RECOMPILE_LIMIT = 64  # shapes one step may be compiled for in a process (dynamo's default is 8)
-# compile=auto compiles runs of at least this many steps: a cold compile of sc's 4-6 shapes takes
-# ~40 s on this 2-core CPU and saves ~1 ms a step (README speed); shorter runs stay eager
+# compile=auto compiles runs of at least this many steps: compiling sc's shapes for one seed takes
+# ~58 s on this 2-core CPU with a cold cache (seconds once inductor's cache holds them) and saves
+# ~1.9 ms a step (README speed): a win from the second run on, about even on the first; shorter
+# runs stay eager
 AUTO_MIN_STEPS = 20_000
 COMPILE_SETTINGS = ("true", "false", "auto")
 
@@ -86,6 +89,10 @@ def compile_in_process() -> None:
     iconf.compile_threads = 1
 
 
+def _drop_proxy_executor_notes(record) -> bool:
+    return "using proxy executor as fallback" not in record.getMessage()
+
+
 def _configure() -> None:
     import warnings
 
@@ -97,6 +104,9 @@ def _configure() -> None:
 
     # torch 2.13's own inductor lowering calls a deprecated helper of its own (not our code)
     warnings.filterwarnings("ignore", message=r"`torch\._prims_common\.check` is deprecated", category=FutureWarning)
+    # cpp_wrapper: LAPACK calls with no C shim (cholesky_ex, one seed's RLS solve) run through
+    # inductor's proxy executor, which it logs as a warning per graph; nothing to act on
+    logging.getLogger("torch._inductor.ir").addFilter(_drop_proxy_executor_notes)
 
     for name in ("recompile_limit", "cache_size_limit"):
         if hasattr(dconf, name) and getattr(dconf, name) < RECOMPILE_LIMIT:
