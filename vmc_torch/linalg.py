@@ -4,8 +4,9 @@ Eagerly, LAPACK's batched Cholesky (potrf + potrs) is the fastest torch has. Com
 stays an opaque call that costs about 1.7 us per 14 x 14 matrix on this CPU (call overhead: the
 arithmetic is ~2,000 flops), 0.83 ms of sc's 2.2 ms step at 10 seeds x 48 slots; the same Cholesky
 written out column by column is ~300 pointwise ops over the batch that inductor fuses into one
-loop, vectorised across matrices (on a GPU one kernel, where cuSOLVER's batched small
-factorisations are launch-bound too). The two agree to float rounding (tests/test_linalg.py).
+loop, vectorised across matrices (on a GPU it would be one generated kernel instead of
+cuSOLVER's batched small factorisations; not measured: no GPU was lent for this work). The two
+agree to float rounding (tests/test_linalg.py).
 """
 from __future__ import annotations
 

@@ -30,7 +30,7 @@ from ..errors import ConfigError
 # the same per-step time (measured, scripts/bench_train.py).
 INDUCTOR_OPTIONS = {"realize_opcount_threshold": 4}
 # on a CPU the graph's wrapper in C++, not Python: ~7 % off sc's step (10 seeds, measured; the
-# step calls ~40 kernels), ~6 s more to compile a graph (GPUs: left to inductor's defaults)
+# step calls ~40 kernels), ~3 s more to compile a graph (GPUs: left to inductor's defaults)
 CPU_OPTIONS = {"cpp_wrapper": True}
 RECOMPILE_LIMIT = 64  # shapes one step may be compiled for in a process (dynamo's default is 8)
 # compile=auto compiles runs of at least this many steps: compiling sc's shapes for one seed takes
