@@ -71,20 +71,16 @@ def _assert_within_rounding(ref, got, perturbed):
 
 @pytest.mark.parametrize("name", LEARNERS)
 def test_step_is_one_graph_and_matches_eager(plant64, name):
-    """fullgraph=True raises on any graph break; 200 steps (several chunks and windows) agree: to
-    1e-5, and for sc (whose compiled RLS solve is written out, vmc_torch.linalg, and whose
-    quadratic RLS amplifies rounding, see below) to the rounding of its inputs."""
+    """fullgraph=True raises on any graph break; 200 steps (several chunks and windows) agree to
+    1e-5 (2 seeds: below UNROLL_MIN_BATCH, sc solves by LAPACK as eagerly; the written-out solve
+    has its own test below)."""
     torch._dynamo.reset()
     lr_e, up, U, TH, st = _setup(plant64, name)
     ref = _train(lr_e, up, U, TH, st, lr_e.step)
     lr_c, up, U, TH, st = _setup(plant64, name)
     compiled = torch.compile(lr_c.step, fullgraph=True, dynamic=False, backend="aot_eager")
     got = _train(lr_c, up, U, TH, st, compiled)
-    if name != "sc":
-        _assert_close(ref, got)
-        return
-    lr_p, up, U, TH, st = _setup(plant64, name)
-    _assert_within_rounding(ref, got, _train(lr_p, up, U * (1 + 1e-15), TH, st, lr_p.step))
+    _assert_close(ref, got)
 
 
 def test_sc_step_with_the_written_out_solve_matches_eager(plant64):
