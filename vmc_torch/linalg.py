@@ -27,7 +27,7 @@ def solve_spd_right(R: torch.Tensor, Q: torch.Tensor) -> torch.Tensor:
     Under torch.compile and for at least UNROLL_MIN_BATCH matrices: `solve_spd_right_unrolled`;
     otherwise LAPACK, by Cholesky above 4 x 4 (a third faster than LU at 14 x 14), by LU up to it
     (as sc's linear RLS always solved)."""
-    if torch.compiler.is_compiling() and R.numel() // max(1, R.shape[-1] ** 2) >= UNROLL_MIN_BATCH:
+    if torch.compiler.is_compiling() and R.shape[:-2].numel() >= UNROLL_MIN_BATCH:
         return solve_spd_right_unrolled(R, Q)
     # the _ex forms: no error check, which is a host sync (R is invertible by construction)
     if R.shape[-1] > 4:
