@@ -234,34 +234,37 @@ class Learner:
         if S != self.n_seeds:
             raise DataError(f"u_train has {S} seeds, the learner has {self.n_seeds}")
         u_half = plant.norm.u_half.to(u_train)
-        running: Dict[str, torch.Tensor] = {}
         robot_moves = torch.zeros(S, device=self.device, dtype=self.dtype)
         step = StepRunner(self.step, self.shape_key, compile and self.compilable(plant), self.device,
                           sync_check=sync_check)
         ts = torch.arange(t_offset, t_offset + N, device=self.device, dtype=torch.float64).to(self.dtype)  # [N]
+        # one step's inputs as views made at once (unbind), its outputs kept and reduced every
+        # log_every steps: the loop adds no eager op per step (~0.1 ms a step on a CPU)
+        t_steps, u_steps, theta_steps = ts.unbind(0), u_train.unbind(1), theta_train.unbind(1)
+        stream_steps = {k: v.unbind(1) for k, v in streams.items()}
+        outputs: List[Dict[str, torch.Tensor]] = []
         t, next_check = 0, 0
         while t < N:
             if t == next_check:
                 next_check = t + max(1, self.prepare_chunk(t + t_offset, N - t))
-            u_t = u_train[:, t]
-            stats = step(ts[t], u_t, theta_train[:, t], plant, **{k: v[:, t] for k, v in streams.items()})
-            if "robot_moves" in stats:
-                robot_moves = robot_moves + stats["robot_moves"]
-            if on_log is not None:
-                logged = {"err_px": ((stats.pop("v1") - u_t) * u_half).norm(dim=-1)}
-                x1 = stats.pop("x1")
-                if x_train is not None:
-                    logged["err_mm"] = 1000 * (x1 - x_train[:, t]).norm(dim=-1)
-                logged.update(stats)
-                for k, v in logged.items():
-                    running[k] = running.get(k, 0) + v
+            outputs.append(step(t_steps[t], u_steps[t], theta_steps[t], plant,
+                                **{k: v[t] for k, v in stream_steps.items()}))
             t += 1
             if progress is not None:
                 progress.update(1)
-            if on_log is not None and (t % log_every == 0 or t == N):
-                n = log_every if t % log_every == 0 else t % log_every
-                on_log(t + t_offset, {k: v / n for k, v in running.items()})
-                running = {}
+            if t % log_every == 0 or t == N:
+                window = slice(t - len(outputs), t)
+                stats = {k: torch.stack([o[k] for o in outputs]) for k in outputs[0]}  # [n, S, ...]
+                outputs = []
+                if "robot_moves" in stats:
+                    robot_moves = robot_moves + stats["robot_moves"].sum(0)
+                if on_log is not None:
+                    means = {"err_px": ((stats.pop("v1") - u_train[:, window].transpose(0, 1)) * u_half).norm(dim=-1).mean(0)}
+                    x1 = stats.pop("x1")
+                    if x_train is not None:
+                        means["err_mm"] = 1000 * (x1 - x_train[:, window].transpose(0, 1)).norm(dim=-1).mean(0)
+                    means.update({k: v.mean(0) for k, v in stats.items()})
+                    on_log(t + t_offset, means)
         self.robot_moves_per_sample = robot_moves / max(N, 1)  # [S] robot moves per training sample
         self.compile_seconds = step.compile_seconds
         self.compiled = step.compiled
