@@ -164,3 +164,32 @@ def test_sharded_compiled_run_after_the_parent_compiled(tmp_path):
     done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.strip().splitlines()[-1] == "compiled True 4"
+
+
+@pytest.mark.parametrize("name", LEARNERS + ("ibvs",))
+def test_reach_is_one_graph_and_matches_eager(plant64, name):
+    """The reach (coarse move, fine moves and the learner's reach parts) traces as one graph too:
+    no host sync between the moves, so a GPU can run it captured; the traced reach gives the eager
+    one's moves (la and ma, 2 fine steps, 24 targets per seed)."""
+    if name == "ibvs":  # a few IK and triangulation iterations: the same ops, a smaller unrolled graph
+        lr = build_learner("ibvs", 2, 0, plant64.n_joints, "cpu", torch.float64, ik_iters=4, triangulate_iters=3,
+                           ik_starts=2)
+        lr.set_model(plant64)
+        up = UnitPlant(plant64, limiter=lr.limiter)
+    else:
+        lr, up, U, TH, st = _setup(plant64, name)
+        _train(lr, up, U, TH, st, lr.step)
+        lr.compact()
+    _, _, u = make_training_data(plant64, [7], 24)
+    theta_now, _, _ = make_training_data(plant64, [8], 24)
+    norm = plant64.normaliser
+    u, theta_now = norm.u_to_unit(u).expand(2, -1, -1), norm.theta_to_unit(theta_now).expand(2, -1, -1)
+    for criterion in ("la", "ma"):
+        reach = lambda u, tc: lr.reach(u, up, criterion, tc, 2)
+        ref = reach(u, theta_now)
+        got = torch.compile(reach, fullgraph=True, dynamic=False, backend="aot_eager")(u, theta_now)
+        for field in ("theta", "x", "outside"):
+            a, b = getattr(ref, field), getattr(got, field)
+            assert a.shape == b.shape == (3, 2, 24) + a.shape[3:], field
+            assert (a.double() - b.double()).abs().max().item() <= 1e-9, f"{criterion} {field}"
+        assert (ref.x[-1] - ref.x[0]).abs().max() > 0, "the fine steps moved nothing: the comparison is empty"

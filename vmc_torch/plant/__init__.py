@@ -144,7 +144,10 @@ class Plant:
         x = ((self.box_lo + self.box_hi) / 2).to(torch.float64).expand(*u.shape[:-1], 3).clone()
         for _ in range(iters):  # Gauss-Newton iterations, not a batch axis
             r = u - self.view.project(x.to(self.dtype)).to(torch.float64)
-            x = x + torch.linalg.lstsq(self.projection_jacobian(x), r.unsqueeze(-1)).solution.squeeze(-1)
+            J = self.projection_jacobian(x)  # [..., 4, 3]: full column rank where two cameras see x
+            # the normal equations (solve_ex: no host sync, unlike lstsq, whose output shape is data-dependent)
+            JT = J.transpose(-1, -2)
+            x = x + torch.linalg.solve_ex(JT @ J, JT @ r.unsqueeze(-1))[0].squeeze(-1)
         return x
 
     def in_box(self, x: torch.Tensor) -> torch.Tensor:
