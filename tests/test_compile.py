@@ -146,6 +146,12 @@ def test_compile_auto_compiles_long_runs_only(monkeypatch):
     assert not compiled.resolve_compile("auto", "cpu", 10 * n)
     with pytest.raises(ConfigError, match=r"^compile must be one of true \| false \| auto, got 'maybe'$"):
         compiled.resolve_compile("maybe", "cpu", n)
+    # an evaluation's compile: auto is off (a cold compile of the reach costs more than it saves)
+    from vmc_torch.config import eval_compile
+
+    assert [eval_compile(v, "compile") for v in ("true", True, "false", False, "auto")] == [True, True, False, False, False]
+    with pytest.raises(ConfigError, match=r"^eval.compile must be one of true \| false \| auto, got 'maybe'$"):
+        eval_compile("maybe", "eval.compile")
 
 
 @pytest.mark.skipif(compile_support("cpu") is not None, reason=f"inductor cannot compile here: {compile_support('cpu')}")
@@ -193,3 +199,28 @@ def test_reach_is_one_graph_and_matches_eager(plant64, name):
             assert a.shape == b.shape == (3, 2, 24) + a.shape[3:], field
             assert (a.double() - b.double()).abs().max().item() <= 1e-9, f"{criterion} {field}"
         assert (ref.x[-1] - ref.x[0]).abs().max() > 0, "the fine steps moved nothing: the comparison is empty"
+
+
+def test_compiled_isolated_evaluation_matches_eager(plant64):
+    """run_isolated(compile=True): one traced graph per criterion, the last chunk padded to the
+    chunk's shape (50 targets in chunks of 16: 16, 16, 16, 2 + 14 padding) and the padding dropped;
+    the errors are the eager ones."""
+    from vmc_torch.tasks import isolated_targets, run_isolated
+
+    lr, up, U, TH, st = _setup(plant64, "sc")
+    _train(lr, up, U, TH, st, lr.step)
+    lr.compact()
+    targets = isolated_targets(plant64, 50, torch.Generator().manual_seed(3))
+    ref = run_isolated(lr, up, targets, ["la", "ma"], 2, chunk=32)
+    torch._dynamo.reset()
+    from torch._dynamo.utils import counters
+
+    counters.clear()
+    got = run_isolated(lr, up, targets, ["la", "ma"], 2, chunk=32, compile=True, backend="aot_eager")
+    assert counters["stats"]["unique_graphs"] == 2, dict(counters["stats"])  # one per criterion, padding included
+    for crit in ("la", "ma"):
+        assert got[crit].keys() == ref[crit].keys()
+        for k, r in ref[crit].items():
+            assert got[crit][k].shape == r.shape, k
+            assert (got[crit][k].double() - r.double()).abs().max().item() <= 1e-9, f"{crit} {k}"
+    assert ref["la"]["cartesian_mm"].shape == (3, 2, 50)

@@ -114,6 +114,7 @@ def _assert_one_line_error(proc, *needles):
     ("device=cuda", "cuda"),
     ("model.a_init=zeros", "a_init"),
     ("model.eta_w=[0,1]", "model.eta_w"),
+    ("eval.compile=maybe", "eval.compile must be one of true | false | auto, got 'maybe'"),
 ])
 def test_train_bad_config_is_one_line(tmp_path, override, needle):
     if override == "device=cuda" and torch.cuda.is_available():

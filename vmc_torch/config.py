@@ -84,6 +84,7 @@ class EvalConf:
     criteria: List[str] = field(default_factory=lambda: ["la", "ma", "mc"])
     seed: int = 12345  # test targets are the same for every training seed
     chunk: int = 8192  # targets x seeds per batch
+    compile: str = "false"  # each chunk's reach through torch.compile: true | false | auto (= false: a graph per criterion, 166 s each on this CPU with a cold cache; README speed)
 
 
 @dataclass
@@ -172,6 +173,7 @@ class EvaluateApp:
     dtype: str = "float32"
     threads: int = 1  # torch CPU threads
     workers: int = 0  # isolated task on a CPU: processes, each a shard of the seeds; 0 = auto (one per core for > 2 seeds)
+    compile: str = "false"  # isolated task: each chunk's reach through torch.compile: true | false | auto (= false; README speed)
     deploy: str = "none"  # none: the plant it was trained on | imperfect: a seeded true plant with lab errors
     imperfect: ImperfectConf = field(default_factory=ImperfectConf)
 
@@ -213,6 +215,7 @@ def validate_train_app(cfg) -> None:
     from .learners.compiled import compile_setting
 
     compile_setting(cfg.compile)  # true | false | auto, one line otherwise
+    eval_compile(cfg.eval.compile, "eval.compile")
     from .learners import get_learner
     from .learners.base import make_options
 
@@ -221,6 +224,18 @@ def validate_train_app(cfg) -> None:
     make_options(get_learner(name).Options, model, name)  # range checks, one line
     for c in cfg.eval.criteria:
         check_criterion(c)
+
+
+def eval_compile(value, name: str) -> bool:
+    """An evaluation's compile option as a bool: true | false | auto; auto is false (compiling the
+    reach costs minutes a graph on a CPU with a cold cache, more than a 20-seed evaluation takes:
+    README speed; no GPU was measured).  Anything else: one line naming the value."""
+    from .learners.compiled import compile_setting
+
+    try:
+        return compile_setting(value) == "true"
+    except ConfigError:
+        raise ConfigError(f"{name} must be one of true | false | auto, got {value!r}") from None
 
 
 TASKS = ("isolated", "line", "ellipse", "csv")
@@ -246,6 +261,7 @@ def validate_evaluate_app(cfg) -> None:
     check_positive("chunk", cfg.chunk)
     check_positive("threads", cfg.threads)
     check_positive("workers", cfg.workers, minimum=0)  # 0: auto
+    eval_compile(cfg.compile, "compile")
     if cfg.task.n_points is not None:
         check_positive("task.n_points", cfg.task.n_points, minimum=2)
     if not cfg.sigma > 0:

@@ -18,7 +18,7 @@ from omegaconf import OmegaConf
 
 from . import pipeline
 from .cli import entry_point, print_table, start_run
-from .config import validate_evaluate_app
+from .config import eval_compile, validate_evaluate_app
 from .imperfect import make_true_plant
 from .learners import UnitPlant
 from .tasks import csv_points, ellipse_points, line_points
@@ -110,7 +110,7 @@ def main(cfg) -> None:
     if name == "isolated":
         errors = pipeline.evaluate_isolated(learner, plant, cfg.n_test, criteria, cfg.fine_steps, cfg.seed, cfg.chunk,
                                             limiter=limiter, noise_seed=cfg.seed, normaliser=trained_on.normaliser,
-                                            workers=cfg.workers)
+                                            workers=cfg.workers, compile=eval_compile(cfg.compile, "compile"))
         report = pipeline.reports(errors, cfg.report_step)
     else:
         report, extra_results = run_trajectory(cfg, learner, uplant, plant, meta, criteria, run_dir)

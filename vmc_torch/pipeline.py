@@ -252,13 +252,15 @@ def load(path, device="cpu", dtype=torch.float32, reach: Optional[Mapping] = Non
 def evaluate_isolated(learner: Learner, plant: Plant, n_test: int, criteria: Sequence, fine_steps: int,
                       seed: int = 12345, chunk: int = 8192, limiter: Optional[bool] = None,
                       noise_seed: Optional[int] = None, normaliser=None,
-                      workers: int = 1) -> Dict[str, Dict[str, torch.Tensor]]:
+                      workers: int = 1, compile: bool = False) -> Dict[str, Dict[str, torch.Tensor]]:
     """§5.3.1: n_test random reachable targets of `plant` (the same for every seed: `seed`), every
     criterion, coarse + fine_steps fine moves -> {criterion: reach_errors dict of [k+1, S, T]}.
     normaliser: the network's units when `plant` is not the one it was trained on (deployment).
     workers: CPU processes that each reach with a shard of the seeds, one torch thread each (0 =
     auto, as training: one per core for more than 2 seeds; the same answers, the seeds being
-    independent); one process where the plant draws sensor noise (one stream for the batch)."""
+    independent); one process where the plant draws sensor noise (one stream for the batch).
+    compile: each chunk's reach through torch.compile (tasks.run_isolated; a graph per criterion,
+    minutes each on a CPU with a cold cache: README speed)."""
     g = torch.Generator(device=plant.device).manual_seed(seed)
     targets = isolated_targets(plant, n_test, g)
     noise = None if noise_seed is None else torch.Generator(device=plant.device).manual_seed(noise_seed)
@@ -268,8 +270,8 @@ def evaluate_isolated(learner: Learner, plant: Plant, n_test: int, criteria: Seq
     draws_noise = noise is not None and getattr(getattr(plant, "noise", None), "std_px", 0) > 0
     shards = [list(range(S))] if draws_noise or learner.model_based else shard_seeds(range(S), workers, plant.device)
     if len(shards) == 1:
-        return run_isolated(learner, uplant, targets, list(criteria), fine_steps, chunk)
-    _FORKED.update(eval=(learner, uplant, targets, list(criteria), fine_steps, chunk, S))
+        return run_isolated(learner, uplant, targets, list(criteria), fine_steps, chunk, compile=compile)
+    _FORKED.update(eval=(learner, uplant, targets, list(criteria), fine_steps, chunk, S, compile))
     try:  # fork: the workers share the learner and plant as they are
         with multiprocessing.get_context("fork").Pool(len(shards)) as pool:
             parts = pool.map(_evaluate_shard, shards)
@@ -283,9 +285,11 @@ def _evaluate_shard(index):
     whole batch would have, one torch thread."""
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)
-    learner, uplant, targets, criteria, fine_steps, chunk, S = _FORKED["eval"]
+    learner, uplant, targets, criteria, fine_steps, chunk, S, compile = _FORKED["eval"]
+    if compile:
+        compile_in_process()
     errors = run_isolated(learner.select_seeds(index), uplant, targets, criteria, fine_steps,
-                          max(1, chunk * len(index) // S))
+                          max(1, chunk * len(index) // S), compile=compile)
     return {c: {k: v.cpu() for k, v in e.items()} for c, e in errors.items()}
 
 

@@ -10,7 +10,7 @@ import torch
 
 from .criteria import Criterion
 from .errors import DataError
-from .metrics import concat_targets, reach_errors
+from .metrics import TARGET_DIM, concat_targets, reach_errors
 
 
 def isolated_targets(plant, n: int, generator: torch.Generator) -> Dict[str, torch.Tensor]:
@@ -87,24 +87,33 @@ def csv_points(path: str | Path, plant, space: str = "world") -> torch.Tensor:
 
 
 def run_isolated(learner, uplant, targets: Dict[str, torch.Tensor], criteria: Iterable[Criterion],
-                 fine_steps: int, chunk: int = 8192) -> Dict[str, Dict[str, torch.Tensor]]:
+                 fine_steps: int, chunk: int = 8192, compile: bool = False,
+                 backend: str = "inductor") -> Dict[str, Dict[str, torch.Tensor]]:
     """Reach every target with every seed's network, per criterion, in chunks of targets.
-    -> {criterion: reach_errors dict of [k+1, S, T] tensors}."""
+    -> {criterion: reach_errors dict of [k+1, S, T] tensors}.  compile: each chunk's reach through
+    torch.compile(fullgraph=True) (one graph per criterion; the last chunk is padded to the chunk's
+    shape, so no other graph is compiled; the padding is dropped from the errors)."""
+    from .learners.compiled import compile_function
+
     plant, norm = uplant.plant, uplant.norm
     S = learner.n_seeds
     u_half = norm.u_half.to(plant.dtype)
     T = targets["x"].shape[0]
     step = max(1, chunk // S)
+    reach = lambda u, tc, crit: learner.reach(u, uplant, crit, tc, fine_steps)  # noqa: E731
+    if compile:
+        reach = compile_function(reach, plant.device, "the reach runs eagerly", backend=backend) or reach
     out: Dict[str, Dict[str, torch.Tensor]] = {}
     for crit in criteria:
         parts = []
         for a in range(0, T, step):
-            x = targets["x"][a:a + step]
-            u_px = targets["u"][a:a + step]
+            n = min(step, T - a)
+            rows = torch.arange(a, a + step, device=targets["x"].device).clamp_max(T - 1) if compile else slice(a, a + n)
+            x, u_px = targets["x"][rows], targets["u"][rows]  # compiled: the last chunk padded with its last target
             u = norm.u_to_unit(u_px).expand(S, -1, -1)
-            tc = norm.theta_to_unit(targets["theta_current"][a:a + step]).expand(S, -1, -1)
-            result = learner.reach(u, uplant, crit, tc, fine_steps)
-            parts.append(reach_errors(result, x, u_px, u_half))
+            tc = norm.theta_to_unit(targets["theta_current"][rows]).expand(S, -1, -1)
+            errors = reach_errors(reach(u, tc, crit), x, u_px, u_half)
+            parts.append({k: v.narrow(TARGET_DIM[k], 0, n) for k, v in errors.items()})
         key = crit if isinstance(crit, str) else getattr(crit, "__name__", "custom")
         out[key] = concat_targets(parts)
     return out

@@ -16,7 +16,7 @@ from omegaconf import OmegaConf
 
 from . import checkpoint, pipeline
 from .cli import entry_point, print_table, start_run
-from .config import validate_train_app
+from .config import eval_compile, validate_train_app
 from .metrics import criteria_distance
 
 
@@ -45,7 +45,7 @@ def main(cfg) -> None:
     t0 = time.perf_counter()
     ev = cfg.eval
     errors = pipeline.evaluate_isolated(learner, plant, ev.n_test, list(ev.criteria), ev.fine_steps, ev.seed, ev.chunk,
-                                        workers=cfg.workers)
+                                        workers=cfg.workers, compile=eval_compile(ev.compile, "eval.compile"))
     report = pipeline.reports(errors, ev.report_step)
     eval_seconds = time.perf_counter() - t0
 

@@ -113,6 +113,22 @@ def _configure() -> None:
             setattr(dconf, name, RECOMPILE_LIMIT)
 
 
+def compile_function(fn: Callable, device, fallback: str, log=None, backend: str = "inductor") -> Optional[Callable]:
+    """fn through torch.compile(fullgraph=True, dynamic=False) with this package's inductor options,
+    or None, after one line `compile=true: <why>; <fallback>`, where inductor cannot compile for
+    `device`.  backend: another torch.compile backend (tests trace with "aot_eager")."""
+    if backend != "inductor":
+        _configure()
+        return torch.compile(fn, fullgraph=True, dynamic=False, backend=backend)
+    why = compile_support(device)
+    if why is not None:
+        (log or _warn)(f"compile=true: {why}; {fallback}")
+        return None
+    _configure()
+    options = {**INDUCTOR_OPTIONS, **(CPU_OPTIONS if torch.device(device).type == "cpu" else {})}
+    return torch.compile(fn, fullgraph=True, dynamic=False, options=options)
+
+
 class StepRunner:
     """step(t, u_t, theta_t, plant, **streams), compiled or eager.
 
@@ -130,14 +146,9 @@ class StepRunner:
         self.fn = step
         self.compiled = False
         if compile:
-            why = compile_support(device)
-            if why is not None:
-                (log or _warn)(f"compile=true: {why}; training runs the eager step")
-            else:
-                _configure()
-                options = {**INDUCTOR_OPTIONS, **(CPU_OPTIONS if torch.device(device).type == "cpu" else {})}
-                self.fn = torch.compile(step, fullgraph=True, dynamic=False, options=options)
-                self.compiled = True
+            fn = compile_function(step, device, "training runs the eager step", log)
+            if fn is not None:
+                self.fn, self.compiled = fn, True
         self._log = log or _warn
 
     def __call__(self, *args, **kwargs) -> Dict[str, torch.Tensor]:
