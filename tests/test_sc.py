@@ -694,6 +694,37 @@ def test_online_anchor_rule_moves_similar_anchors_by_the_coarse_error(plant, tra
     lr.state["v"] = before
 
 
+def test_quadratic_adapt_is_the_secant_step_in_the_features(plant, trained):
+    """Eq. (26) online with the quadratic model: the chosen sub-cluster's M takes the secant step
+    over the move's feature change df = f(v1 - v^j) - f(v0 - v^j), so its residual on the move
+    shrinks by (1 - rate): dtheta - M' df = (1 - rate) (dtheta - M df); A = M'[..., :4]; no other
+    sub-cluster changes."""
+    lr, u = trained
+    assert lr.quadratic
+    up = UnitPlant(plant, limiter=True)
+    u1 = u[:, 3:4]
+    res = lr.reach(u1, up, "mc", None, fine_steps=1)
+    c, mu = lr.candidates(u1, None)
+    m, b = int(mu[0, 0]), int(choose(c, "mc")[0, 0])
+    before = {k: lr.state[k].clone() for k in ("M", "A", "v")}
+    eta, lr.online_anchor_eta = lr.online_anchor_eta, 0.0  # the anchors' own rule is tested above
+    lr.adapt(u1, res, up, "mc", None)
+    lr.online_anchor_eta = eta
+    rate = lr.schedules.pairs["eta_a"][1]
+    anchor = before["v"][0, m, b]
+    df = quad_features(lr.E, res.v[1, 0, 0] - anchor) - quad_features(lr.E, res.v[0, 0, 0] - anchor)
+    dtheta = res.theta[1, 0, 0] - res.theta[0, 0, 0]
+    old = dtheta - before["M"][0, m, b] @ df
+    new = dtheta - lr.state["M"][0, m, b] @ df
+    assert float(old.norm()) > 1e-4, "the move was already predicted: nothing to check"
+    torch.testing.assert_close(new, (1 - rate) * old, rtol=0, atol=1e-10)
+    torch.testing.assert_close(lr.state["A"][0, m, b], lr.state["M"][0, m, b, :, :4], rtol=0, atol=0)
+    changed = (lr.state["M"] != before["M"]).flatten(3).any(-1)  # [S, L, C]
+    assert changed.sum() == 1 and bool(changed[0, m, b])
+    for k, v in before.items():
+        lr.state[k] = v
+
+
 # ------------------------------------------------------------------------------------ 10. stalled reaches
 def test_ranked_orders_candidates_by_the_criterion():
     lr = _hand_sc(min_moves=0, limit_aware=False)

@@ -330,10 +330,14 @@ class SubclusterSOM(Learner):
         """Eq. (26) on the sub-clusters (mu, beta) [S, ...] from one move each (dtheta [S, ..., 6],
         dv [S, ..., 4]); the cached cond(A) follows."""
         idx = self.seeds.view(-1, *([1] * (mu.dim() - 1)))
-        A_new = broyden_update(self.state["A"][idx, mu, beta], dtheta, dv, rate=rate)
-        self.state["A"][idx, mu, beta] = A_new
+        self.set_jacobian(mu, beta, broyden_update(self.state["A"][idx, mu, beta], dtheta, dv, rate=rate))
+
+    def set_jacobian(self, mu: torch.Tensor, beta: torch.Tensor, A: torch.Tensor) -> None:
+        """A of the sub-clusters (mu, beta) [S, ...] <- A [S, ..., 6, 4]; the cached cond(A) follows."""
+        idx = self.seeds.view(-1, *([1] * (mu.dim() - 1)))
+        self.state["A"][idx, mu, beta] = A
         if self._cond is not None:
-            self._cond[idx, mu, beta] = condition_number(A_new)
+            self._cond[idx, mu, beta] = condition_number(A)
 
     def subcluster_counts(self) -> torch.Tensor:
         """count [S, L]: N_gamma of every neuron."""
