@@ -202,9 +202,8 @@ def test_reach_is_one_graph_and_matches_eager(plant64, name):
 
 
 def test_compiled_isolated_evaluation_matches_eager(plant64):
-    """run_isolated(compile=True): one traced graph per criterion, the last chunk padded to the
-    chunk's shape (50 targets in chunks of 16: 16, 16, 16, 2 + 14 padding) and the padding dropped;
-    the errors are the eager ones."""
+    """run_isolated(compile=True): a traced graph per criterion and chunk shape (50 targets in
+    chunks of 16: 16, 16, 16, 2), and the errors are the eager ones."""
     from vmc_torch.tasks import isolated_targets, run_isolated
 
     lr, up, U, TH, st = _setup(plant64, "sc")
@@ -217,7 +216,7 @@ def test_compiled_isolated_evaluation_matches_eager(plant64):
 
     counters.clear()
     got = run_isolated(lr, up, targets, ["la", "ma"], 2, chunk=32, compile=True, backend="aot_eager")
-    assert counters["stats"]["unique_graphs"] == 2, dict(counters["stats"])  # one per criterion, padding included
+    assert counters["stats"]["unique_graphs"] == 4, dict(counters["stats"])  # 2 criteria x 2 chunk shapes
     for crit in ("la", "ma"):
         assert got[crit].keys() == ref[crit].keys()
         for k, r in ref[crit].items():

@@ -10,7 +10,7 @@ import torch
 
 from .criteria import Criterion
 from .errors import DataError
-from .metrics import TARGET_DIM, concat_targets, reach_errors
+from .metrics import concat_targets, reach_errors
 
 
 def isolated_targets(plant, n: int, generator: torch.Generator) -> Dict[str, torch.Tensor]:
@@ -91,8 +91,9 @@ def run_isolated(learner, uplant, targets: Dict[str, torch.Tensor], criteria: It
                  backend: str = "inductor") -> Dict[str, Dict[str, torch.Tensor]]:
     """Reach every target with every seed's network, per criterion, in chunks of targets.
     -> {criterion: reach_errors dict of [k+1, S, T] tensors}.  compile: each chunk's reach through
-    torch.compile(fullgraph=True) (one graph per criterion; the last chunk is padded to the chunk's
-    shape, so no other graph is compiled; the padding is dropped from the errors)."""
+    torch.compile(fullgraph=True): a graph per criterion and chunk shape (a shorter last chunk is
+    its own graph; padding it instead would change the reach: the probe budget is a share of the
+    batch)."""
     from .learners.compiled import compile_function
 
     plant, norm = uplant.plant, uplant.norm
@@ -107,13 +108,11 @@ def run_isolated(learner, uplant, targets: Dict[str, torch.Tensor], criteria: It
     for crit in criteria:
         parts = []
         for a in range(0, T, step):
-            n = min(step, T - a)
-            rows = torch.arange(a, a + step, device=targets["x"].device).clamp_max(T - 1) if compile else slice(a, a + n)
-            x, u_px = targets["x"][rows], targets["u"][rows]  # compiled: the last chunk padded with its last target
+            x = targets["x"][a:a + step]
+            u_px = targets["u"][a:a + step]
             u = norm.u_to_unit(u_px).expand(S, -1, -1)
-            tc = norm.theta_to_unit(targets["theta_current"][rows]).expand(S, -1, -1)
-            errors = reach_errors(reach(u, tc, crit), x, u_px, u_half)
-            parts.append({k: v.narrow(TARGET_DIM[k], 0, n) for k, v in errors.items()})
+            tc = norm.theta_to_unit(targets["theta_current"][a:a + step]).expand(S, -1, -1)
+            parts.append(reach_errors(reach(u, tc, crit), x, u_px, u_half))
         key = crit if isinstance(crit, str) else getattr(crit, "__name__", "custom")
         out[key] = concat_targets(parts)
     return out
