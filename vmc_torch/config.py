@@ -84,7 +84,7 @@ class EvalConf:
     criteria: List[str] = field(default_factory=lambda: ["la", "ma", "mc"])
     seed: int = 12345  # test targets are the same for every training seed
     chunk: int = 8192  # targets x seeds per batch
-    compile: str = "false"  # each chunk's reach through torch.compile: true | false | auto (= false: a graph per criterion, 166 s each on this CPU with a cold cache; README speed)
+    compile: str = "false"  # each chunk's reach through torch.compile: true | false | auto (= false: a graph per criterion and chunk shape, minutes each on this CPU with a cold cache; README speed)
 
 
 @dataclass

@@ -259,7 +259,7 @@ def evaluate_isolated(learner: Learner, plant: Plant, n_test: int, criteria: Seq
     workers: CPU processes that each reach with a shard of the seeds, one torch thread each (0 =
     auto, as training: one per core for more than 2 seeds; the same answers, the seeds being
     independent); one process where the plant draws sensor noise (one stream for the batch).
-    compile: each chunk's reach through torch.compile (tasks.run_isolated; a graph per criterion,
+    compile: each chunk's reach through torch.compile (tasks.run_isolated; a graph per criterion and chunk shape,
     minutes each on a CPU with a cold cache: README speed)."""
     g = torch.Generator(device=plant.device).manual_seed(seed)
     targets = isolated_targets(plant, n_test, g)
