@@ -232,10 +232,7 @@ def eval_compile(value, name: str) -> bool:
     README speed; no GPU was measured).  Anything else: one line naming the value."""
     from .learners.compiled import compile_setting
 
-    try:
-        return compile_setting(value) == "true"
-    except ConfigError:
-        raise ConfigError(f"{name} must be one of true | false | auto, got {value!r}") from None
+    return compile_setting(value, name) == "true"
 
 
 TASKS = ("isolated", "line", "ellipse", "csv")

@@ -239,7 +239,7 @@ class Learner:
                           sync_check=sync_check)
         ts = torch.arange(t_offset, t_offset + N, device=self.device, dtype=torch.float64).to(self.dtype)  # [N]
         # one step's inputs as views made at once (unbind), its outputs kept and reduced every
-        # log_every steps: the loop adds no eager op per step (~0.1 ms a step on a CPU)
+        # log_every steps: the loop adds no eager op per step (logging cost ~0.03 ms a step, sc, 1 seed)
         t_steps, u_steps, theta_steps = ts.unbind(0), u_train.unbind(1), theta_train.unbind(1)
         stream_steps = {k: v.unbind(1) for k, v in streams.items()}
         outputs: List[Dict[str, torch.Tensor]] = []

@@ -41,11 +41,11 @@ AUTO_MIN_STEPS = 20_000
 COMPILE_SETTINGS = ("true", "false", "auto")
 
 
-def compile_setting(value) -> str:
-    """The `compile` option as one of true | false | auto (bools and their strings accepted)."""
+def compile_setting(value, name: str = "compile") -> str:
+    """The option `name` as one of true | false | auto (bools and their strings accepted)."""
     text = str(value).strip().lower()
     if text not in COMPILE_SETTINGS:
-        raise ConfigError(f"compile must be one of {' | '.join(COMPILE_SETTINGS)}, got {value!r}")
+        raise ConfigError(f"{name} must be one of {' | '.join(COMPILE_SETTINGS)}, got {value!r}")
     return text
 
 
@@ -117,16 +117,15 @@ def compile_function(fn: Callable, device, fallback: str, log=None, backend: str
     """fn through torch.compile(fullgraph=True, dynamic=False) with this package's inductor options,
     or None, after one line `compile=true: <why>; <fallback>`, where inductor cannot compile for
     `device`.  backend: another torch.compile backend (tests trace with "aot_eager")."""
-    if backend != "inductor":
-        _configure()
-        return torch.compile(fn, fullgraph=True, dynamic=False, backend=backend)
-    why = compile_support(device)
-    if why is not None:
-        (log or _warn)(f"compile=true: {why}; {fallback}")
-        return None
+    options = None
+    if backend == "inductor":
+        why = compile_support(device)
+        if why is not None:
+            (log or _warn)(f"compile=true: {why}; {fallback}")
+            return None
+        options = {**INDUCTOR_OPTIONS, **(CPU_OPTIONS if torch.device(device).type == "cpu" else {})}
     _configure()
-    options = {**INDUCTOR_OPTIONS, **(CPU_OPTIONS if torch.device(device).type == "cpu" else {})}
-    return torch.compile(fn, fullgraph=True, dynamic=False, options=options)
+    return torch.compile(fn, fullgraph=True, dynamic=False, backend=backend, options=options)
 
 
 class StepRunner:

@@ -416,26 +416,24 @@ class RedundantSOM(SubclusterSOM):
             similar = (th.unsqueeze(1) - th_b[:, :, None, None]).norm(dim=-1) < self.K  # [S, T, L, C]
             w = self.online_anchor_eta * h.unsqueeze(-1) * (live.unsqueeze(1) & similar) * ok[..., None, None]
             self.state["v"] = self.state["v"] + torch.einsum("stlc,std->slcd", w, e)  # quadratic: M moves with it
+        super().adapt(u, result, plant, criterion, theta_current)
+
+    def learn_move(self, mu, beta, result, rate: float) -> None:
+        """Eq. (26) from the first fine move; quadratic: the secant step on M over the move's
+        feature change df = f(v1 - v^j) - f(v0 - v^j) (the RLS pair of training), so M predicts the
+        move just seen (a step on A alone, dtheta - A dv, would count the quadratic part's share twice)."""
         if not self.quadratic:
-            return super().adapt(u, result, plant, criterion, theta_current)
-        if result.theta.shape[0] < 2:
-            return
-        # Eq. (26) in the quadratic model's features: the secant step on M over the move's feature
-        # change df = f(v1 - v^j) - f(v0 - v^j) (the RLS pair of training), so M predicts the move just
-        # seen; a step on A alone (dtheta - A dv) would count the quadratic part's share twice
-        c, mu = self.candidates(u, theta_current)
-        beta = choose(c, criterion)  # [S, T]
+            return super().learn_move(mu, beta, result, rate)
         idx = self.seeds.view(-1, 1)
         anchor = self.state["v"][idx, mu, beta]  # [S, T, 4]
         df = quad_features(self.E, result.v[1] - anchor) - quad_features(self.E, result.v[0] - anchor)
-        M = broyden_update(self.state["M"][idx, mu, beta], result.theta[1] - result.theta[0], df,
-                           rate=self.schedules.pairs["eta_a"][1])
+        M = broyden_update(self.state["M"][idx, mu, beta], result.theta[1] - result.theta[0], df, rate=rate)
         self.state["M"][idx, mu, beta] = M
         self.set_jacobian(mu, beta, M[..., :4])
 
     def update_jacobian(self, mu, beta, dtheta, dv, rate: float) -> None:
         """Eq. (26) on A; quadratic: the model's linear part M[..., :4] is A, and follows it (the
-        online rule of `adapt` steps on M in its features instead)."""
+        online rule of `adapt`, `learn_move`, steps on M in its features instead)."""
         if not self.quadratic:
             return super().update_jacobian(mu, beta, dtheta, dv, rate)
         idx = self.seeds.view(-1, *([1] * (mu.dim() - 1)))

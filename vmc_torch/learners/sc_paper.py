@@ -322,8 +322,11 @@ class SubclusterSOM(Learner):
             return
         c, mu = self.candidates(u, theta_current)
         beta = choose(c, criterion)  # [S, T]
-        eta_a = self.schedules.pairs["eta_a"][1]  # the final rate of Eq. (16)
-        self.update_jacobian(mu, beta, result.theta[1] - result.theta[0], result.v[1] - result.v[0], eta_a)
+        self.learn_move(mu, beta, result, self.schedules.pairs["eta_a"][1])  # the final rate of Eq. (16)
+
+    def learn_move(self, mu: torch.Tensor, beta: torch.Tensor, result, rate: float) -> None:
+        """Eq. (26) on the sub-clusters (mu, beta) [S, T] from the first fine move of `result`."""
+        self.update_jacobian(mu, beta, result.theta[1] - result.theta[0], result.v[1] - result.v[0], rate)
 
     def update_jacobian(self, mu: torch.Tensor, beta: torch.Tensor, dtheta: torch.Tensor, dv: torch.Tensor,
                         rate: float) -> None:
