@@ -83,9 +83,53 @@ def test_step_is_one_graph_and_matches_eager(plant64, name):
     _assert_close(ref, got)
 
 
+def _graph_ops(fn, *args):
+    """The ops of fn's dynamo graph (fullgraph) for these inputs, as strings, and its outputs."""
+    ops = []
+
+    def backend(gm, example_inputs):
+        ops.extend(str(n.target) for n in gm.graph.nodes if n.op in ("call_function", "call_method"))
+        return gm.forward
+
+    out = torch.compile(fn, fullgraph=True, backend=backend)(*args)
+    return ops, out
+
+
+def test_compiled_forward_kinematics_is_the_eager_one(plant64):
+    """Robot.position compiled (for UNROLL_MIN_BATCH configurations or more: joint by joint, the
+    batch innermost) gives the eager fused FK's positions to float64 rounding, over the joint range."""
+    torch._dynamo.reset()
+    g = torch.Generator().manual_seed(0)
+    lo, hi = plant64.robot.lower, plant64.robot.upper
+    theta = lo + (hi - lo) * torch.rand(300, plant64.n_joints, generator=g, dtype=torch.float64)
+    ops, got = _graph_ops(plant64.position, theta.view(3, 100, -1))
+    assert not [op for op in ops if "mm" in op or "matmul" in op], "the compiled FK still calls a GEMM"
+    torch.testing.assert_close(got.view(300, 3), plant64.position(theta), rtol=0, atol=1e-15)
+
+
+def test_compiled_symmetric_products_are_the_definition():
+    """sc's sym_products (compiled: the products written out; eagerly a matmul with E) is
+    sum_km E_pkm a_k b_m in both, for a != b (the fine step's bilinear term) and a = b (phi)."""
+    from vmc_torch.learners.sc import quad_index, sym_products
+
+    torch._dynamo.reset()
+    E = quad_index(dtype=torch.float64)
+    g = torch.Generator().manual_seed(1)
+    a, b = torch.randn(2, UNROLL_MIN_BATCH, 4, generator=g, dtype=torch.float64).unbind(0)  # written out
+    for x, y in ((a, b), (a, a)):
+        ops, got = _graph_ops(lambda p, q: sym_products(E, p, q), x, y)
+        assert not [op for op in ops if "matmul" in op], "the compiled products still call a GEMM"
+        w = torch.einsum("pkm,nk,nm->np", E, x, y)
+        torch.testing.assert_close(got, w, rtol=0, atol=1e-15)
+        torch.testing.assert_close(sym_products(E, x, y), w, rtol=0, atol=1e-15)
+        assert torch.equal(got[:, 1], x[:, 0] * y[:, 1] + x[:, 1] * y[:, 0])  # (0, 1), by hand
+        torch._dynamo.reset()
+
+
 def test_sc_step_with_the_written_out_solve_matches_eager(plant64):
     """8 seeds x a 16-slot window reach UNROLL_MIN_BATCH: the compiled step solves the RLS with
-    vmc_torch.linalg's written-out Cholesky and still trains to the eager state (to rounding)."""
+    vmc_torch.linalg's written-out Cholesky (and runs the plant's FK by joint, sc's quadratic
+    features written out) and still trains to the eager state (to rounding)."""
     torch._dynamo.reset()
     register_compile_ops()
     lr_e, up, U, TH, st = _setup(plant64, "sc", S=8)

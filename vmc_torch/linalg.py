@@ -21,13 +21,21 @@ UNROLL_MIN_BATCH = 128
 SPD_PIVOT_FLOOR = 1e-30
 
 
+def written_out(batch: int) -> bool:
+    """Whether an op over `batch` small items takes its written-out form (this module's solve, the
+    plant's forward kinematics by joint, sc's quadratic features): under torch.compile and for at
+    least UNROLL_MIN_BATCH items; for fewer, the fixed cost of the extra kernels outweighs the
+    saving (sc, one seed: 35.6 -> 41.5 s with the written-out FK and features, measured)."""
+    return torch.compiler.is_compiling() and batch >= UNROLL_MIN_BATCH
+
+
 def solve_spd_right(R: torch.Tensor, Q: torch.Tensor) -> torch.Tensor:
     """A = Q R^-1 for R [..., F, F] symmetric positive definite, Q [..., k, F] -> A [..., k, F].
 
     Under torch.compile and for at least UNROLL_MIN_BATCH matrices: `solve_spd_right_unrolled`;
     otherwise LAPACK, by Cholesky above 4 x 4 (a third faster than LU at 14 x 14), by LU up to it
     (as sc's linear RLS always solved)."""
-    if torch.compiler.is_compiling() and R.shape[:-2].numel() >= UNROLL_MIN_BATCH:
+    if written_out(R.shape[:-2].numel()):
         return solve_spd_right_unrolled(R, Q)
     # the _ex forms: no error check, which is a host sync (R is invertible by construction)
     if R.shape[-1] > 4:
@@ -41,7 +49,7 @@ def solve_spd_right_unrolled(R: torch.Tensor, Q: torch.Tensor) -> torch.Tensor:
     the k rows q of Q at once. Every op is pointwise over the batch, on a column [F, ...] or an
     entry [...] (for a fixed, small F: F^2 / 2 column ops and k-vector ops, no loop over the batch)."""
     F = R.shape[-1]
-    R, Q = _batch_inner(R), _batch_inner(Q)  # [F, F, ...], [k, F, ...]: each entry a contiguous [...]
+    R, Q = batch_inner(R), batch_inner(Q)  # [F, F, ...], [k, F, ...]: each entry a contiguous [...]
     below = torch.arange(F, device=R.device).view(F, *([1] * (R.dim() - 2)))  # row index of a column
     L, inv_diag = [], []  # the columns of L, [F, ...] (0 above the diagonal); 1 / L[j, j], [...]
     for j in range(F):  # column j: R[:, j] - sum_k<j L[:, k] L[j, k], over L[j, j]
@@ -65,7 +73,7 @@ def solve_spd_right_unrolled(R: torch.Tensor, Q: torch.Tensor) -> torch.Tensor:
     return torch.stack(a, dim=1).movedim((0, 1), (-2, -1))  # [k, F, ...] -> [..., k, F]
 
 
-def _batch_inner(x: torch.Tensor) -> torch.Tensor:
+def batch_inner(x: torch.Tensor) -> torch.Tensor:
     """x [..., a, b] -> [a, b, ...] stored contiguously.  Compiled, a plain .contiguous() is a
     pointwise copy that inductor inlines into its consumers (strided, scalar loads again); its
     stride-order prim materialises the copy once."""
@@ -79,7 +87,7 @@ _prims_registered = False
 
 
 def register_compile_ops() -> None:
-    """Register inductor's prims (`_batch_inner`) before compiling (vmc_torch.learners.compiled
+    """Register inductor's prims (`batch_inner`) before compiling (vmc_torch.learners.compiled
     does): importing them costs ~1 s, so it is not done at import; without them a compiled solve
     is right but slower."""
     global _prims_registered

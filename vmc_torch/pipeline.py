@@ -54,6 +54,13 @@ def make_training_data(plant: Plant, seeds: Sequence[int], n_train: int):
     return tuple(torch.stack([p[i] for p in parts]) for i in range(3))
 
 
+def draw_streams(learner: Learner, seeds: Sequence[int], n_train: int) -> Dict[str, torch.Tensor]:
+    """The learner's own random streams for n_train steps of each seed ([S, n_train, ...] each),
+    from each seed's stream-2 generator (so batched seeds equal separate runs)."""
+    per_seed = [learner.draw_streams(n_train, g) for g in seed_generators(seeds, learner.device, 2)]
+    return {k: torch.stack([p[k] for p in per_seed]) for k in (per_seed[0] if per_seed else {})}
+
+
 @dataclass
 class Trained:
     """What `train` returns: the learner (seed axis = the seeds in order), the plant it was
@@ -180,8 +187,7 @@ def _train_batch(plant, model, seeds, n_train, noise_seed, log_dir, log_every, p
 
         bar = tqdm(total=n_train, desc=f"train {name} x{len(seeds)}", unit="step", mininterval=1.0)
     t0 = time.perf_counter()
-    per_seed = [learner.draw_streams(n_train, g) for g in seed_generators(seeds, device, 2)]
-    streams = {k: torch.stack([p[k] for p in per_seed]) for k in (per_seed[0] if per_seed else {})}
+    streams = draw_streams(learner, seeds, n_train)
     on_log = (lambda t, means: logger.train_scalars(t, means, learner)) if logger is not None else None
     learner.fit(norm.u_to_unit(u), norm.theta_to_unit(theta), uplant, x_train=x, streams=streams,
                 on_log=on_log, log_every=log_every, progress=bar, compile=compile,

@@ -24,6 +24,7 @@ import torch
 import pytorch_kinematics as pk
 
 from vmc_torch.errors import RobotError, check_last_dim
+from vmc_torch.linalg import batch_inner, written_out
 
 __all__ = ["Robot"]
 
@@ -141,6 +142,7 @@ def _step_matrices(A: torch.Tensor, types: Sequence[str]):
             b[j, 0:3] = M[:, 2]
         b[j, 6:9] = t
     return W, b
+
 
 
 class Robot:
@@ -287,6 +289,8 @@ class Robot:
         lead = theta.shape[:-1]
         th = theta.reshape(-1, self.n_learned)
         W, b, y_tip, _, _, _ = self._params(th.dtype)
+        if written_out(th.shape[0]):
+            return self._position_by_joint(th, W, b, y_tip).reshape(*lead, 3)
         c = torch.cos(th).unsqueeze(-1).unbind(1)   # n x [B, 1]
         s = torch.sin(th).unsqueeze(-1).unbind(1)
         q = None if self._all_rev else th.unsqueeze(-1).unbind(1)
@@ -302,6 +306,21 @@ class Robot:
         if p.shape[0] != th.shape[0]:  # a single prismatic joint: p never met the batch
             p = p.expand(th.shape[0], 3)
         return p.reshape(*lead, 3)
+
+    def _position_by_joint(self, th, W, b, y_tip) -> torch.Tensor:
+        """`position`'s pass with the batch innermost (compiled): th [B, n] -> [B, 3].  Each value
+        is a [k, B] block (rows: a joint's angle, a coordinate), so inductor vectorises every op
+        across configurations; in `position`'s layout the GEMMs are [B, 3] x [3, 9] extern calls
+        and the rest loads strided 3- and 9-wide rows (~10 % of a compiled 10-seed sc step)."""
+        cols = batch_inner(th.unsqueeze(-1)).squeeze(1)  # [n, B]: each joint's angles contiguous
+        c, s = torch.cos(cols).unsqueeze(1), torch.sin(cols).unsqueeze(1)  # [n, 1, B]
+        Y = y_tip.view(9, 1)  # the tip is constant before the last joint
+        for j in range(self.n_learned - 1, -1, -1):
+            if j < self.n_learned - 1:
+                Y = b[j].unsqueeze(-1) + (W[j].unsqueeze(-1) * p.unsqueeze(1)).sum(0)  # [9, B] = b + W^T p
+            ya, yb, yc = Y[0:3], Y[3:6], Y[6:9]
+            p = yc + c[j] * ya + s[j] * yb if self._rev[j] else yc + cols[j] * ya  # [3, B]
+        return p.expand(3, th.shape[0]).transpose(0, 1)
 
     def jacobian(self, theta: torch.Tensor) -> torch.Tensor:
         """Position Jacobian d position / d theta: theta [..., n_learned] -> [..., 3, n_learned] m/rad.

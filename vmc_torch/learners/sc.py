@@ -50,7 +50,7 @@ import torch
 
 from ..criteria import Candidates, choose
 from ..errors import ConfigError
-from ..linalg import solve_spd_right
+from ..linalg import solve_spd_right, written_out
 from .base import TEST_TIME, UnitPlant, broyden_update
 from .reach import (Backtrack, Broyden, LandingJacobian, LimitAware, Probe, Restarts, StallWatch, free_step,
                     step_into_limits)
@@ -76,10 +76,22 @@ def quad_index(device=None, dtype=None) -> torch.Tensor:
     return E
 
 
+def sym_products(E: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """sum_km E_pkm a_k b_m: a, b [..., 4] -> [..., 10] (a_i b_i, and a_i b_j + a_j b_i for i < j).
+    Eagerly (and for small batches) a matmul, few ops; compiled, the products themselves, which
+    inductor fuses (the matmul was an extern GEMM call, [B, 16] x [16, 10], ~8 % of a compiled
+    10-seed sc step). Each sum has at most two nonzero terms, so both are the same sums."""
+    if not written_out(a.shape[:-1].numel()):
+        return (a.unsqueeze(-1) * b.unsqueeze(-2)).flatten(-2) @ E.flatten(1).T
+    rows = []
+    for i in range(4):  # quad_index's order: (0, 0), (0, 1), ..., (3, 3)
+        rows += [a[..., i:i + 1] * b[..., i:i + 1], a[..., i:i + 1] * b[..., i + 1:] + b[..., i:i + 1] * a[..., i + 1:]]
+    return torch.cat(rows, dim=-1)
+
+
 def quad_features(E: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
     """[d, phi(d) / QUAD_SCALE]: d [..., 4] -> [..., 14] (a pair's features are f(d_b) - f(d_a))."""
-    outer = (d.unsqueeze(-1) * d.unsqueeze(-2)).flatten(-2)  # [..., 16]
-    phi = outer @ E.flatten(1).T  # [..., 10]: sum_km E_pkm d_k d_m (a matmul: few small ops per step)
+    phi = sym_products(E, d, d)  # [..., 10]: sum_km E_pkm d_k d_m
     return torch.cat([d, phi * (0.5 / QUAD_SCALE)], dim=-1)
 
 
@@ -256,12 +268,16 @@ class RedundantSOM(SubclusterSOM):
         if self.track_error > 0:
             self.state.update(err=z())
 
-    def _ridge_eye(self, *lead, n: int = 4) -> torch.Tensor:
-        """The RLS ridge [*lead, n, n]: ridge on the 4 linear features, ridge_quad on the quadratic ones."""
-        eye = self.ridge * torch.eye(n, device=self.device, dtype=self.dtype)
+    def _ridge_diag(self, n: int = 4) -> torch.Tensor:
+        """The RLS ridge's diagonal [n]: ridge on the 4 linear features, ridge_quad on the quadratic ones."""
+        diag = torch.full((n,), self.ridge, device=self.device, dtype=self.dtype)
         if n > 4:
-            eye[4:, 4:] = eye[4:, 4:] * (self.ridge_quad / self.ridge)
-        return eye.expand(*lead, n, n).clone()
+            diag[4:] = diag[4:] * (self.ridge_quad / self.ridge)
+        return diag
+
+    def _ridge_eye(self, *lead, n: int = 4) -> torch.Tensor:
+        """The RLS ridge [*lead, n, n] (diagonal, `_ridge_diag`)."""
+        return torch.diag_embed(self._ridge_diag(n)).expand(*lead, n, n).clone()
 
     def grow(self, capacity: int) -> None:
         old = self.capacity
@@ -288,12 +304,14 @@ class RedundantSOM(SubclusterSOM):
             M0 = torch.cat([M0, M0.new_zeros(*M0.shape[:-1], 10)], dim=-1)
             bank["M"] = torch.where(m.unsqueeze(-1), M0, bank["M"])
         bank["R"] = torch.where(m.unsqueeze(-1), R0, bank["R"])
-        bank["Q"] = torch.where(m.unsqueeze(-1), M0 @ R0, bank["Q"])  # so Q R^-1 = A (M) at creation
+        # Q = M0 R0, so Q R^-1 = A (M) at creation: R0 is diagonal, so a column scaling (exactly the
+        # product; a batched GEMM over the window was ~7 % of a compiled 10-seed step)
+        bank["Q"] = torch.where(m.unsqueeze(-1), M0 * self._ridge_diag(self.n_features), bank["Q"])
         bank["pairs"] = torch.where(new, torch.zeros_like(bank["pairs"]), bank["pairs"])
         if self.fine_jacobian:  # A_f starts as A
             bank["Af"] = torch.where(m.unsqueeze(-1), bank["A"], bank["Af"])
             bank["Rf"] = torch.where(m.unsqueeze(-1), R0, bank["Rf"])
-            bank["Qf"] = torch.where(m.unsqueeze(-1), bank["A"] @ R0, bank["Qf"])
+            bank["Qf"] = torch.where(m.unsqueeze(-1), bank["A"] * self._ridge_diag(), bank["Qf"])
 
     def after_clustering(self, bank, h_sub, live, plant: UnitPlant):
         """Re-observe every centre Eq. (22) moved: one robot move each (-> moves [S])."""
@@ -334,7 +352,7 @@ class RedundantSOM(SubclusterSOM):
         e = u - v0
         at = v0 + e / 2 if self.fine_point == "midpoint" else v0
         # J(at) e = M [e, dphi(at) e]: dphi(at) e = sum_km E_pkm e_k at_m (vectors, not the 6 x 4 J)
-        bilinear = (e.unsqueeze(-1) * (at - bank["v"]).unsqueeze(-2)).flatten(-2) @ self.E.flatten(1).T
+        bilinear = sym_products(self.E, e, at - bank["v"])
         return _mv(bank["M"], torch.cat([e, bilinear / QUAD_SCALE], dim=-1))
 
     def fine_excitation(self, streams) -> torch.Tensor | float:

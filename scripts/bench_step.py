@@ -1,0 +1,89 @@
+"""Process CPU time of one compiled training step on a trained network (its banks full, late in
+training): the figure the step's speed work is measured by. End-to-end train_seconds on this
+shared 2-core machine moved by up to 30 % between identical runs (sc, 20 seeds: 126.0 and 161.4 s
+for the same code); this moves by a few per cent.
+
+    PYTHONPATH=. python scripts/bench_step.py outputs/<run>/checkpoint.safetensors
+    PYTHONPATH=. python scripts/bench_step.py <checkpoint> --seeds 10 --steps 3000 --profile
+
+The learner (the first --seeds networks of the checkpoint, all by default) goes on training from
+step --t (default 80 % of n_train) on its own seeds' data and random streams, one torch thread,
+the step compiled as `fit` compiles it (vmc_torch.learners.compiled). After one call that
+compiles, --blocks blocks of --steps / --blocks steps are timed; it prints the ms per step of each
+block (process CPU time) and their minimum. --profile adds torch.profiler's table over 300 more
+steps (the graph's kernels show with inductor's `cpp.enable_kernel_profile` and no cpp_wrapper).
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+from vmc_torch import pipeline
+from vmc_torch.learners import UnitPlant
+from vmc_torch.learners.compiled import compile_function
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("checkpoint")
+    ap.add_argument("--seeds", type=int, default=0, help="the first n networks (0: all)")
+    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--blocks", type=int, default=3)
+    ap.add_argument("--t", type=int, default=-1, help="the step training resumes from (-1: 80 %% of n_train)")
+    ap.add_argument("--profile", action="store_true")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    torch.set_flush_denormal(True)
+    loaded = pipeline.load(args.checkpoint)
+    learner, plant = loaded.learner, loaded.plant
+    n = args.seeds or learner.n_seeds
+    if n < learner.n_seeds:
+        learner = learner.select_seeds(range(n))
+    seeds = loaded.meta["seeds"][:n]
+    n_train = learner.n_train
+    t0 = int(0.8 * n_train) if args.t < 0 else args.t
+    if not 0 <= t0 < n_train - args.steps - 301:
+        raise SystemExit(f"--t {t0} with --steps {args.steps} does not fit in n_train {n_train}")
+    theta, _, u = pipeline.make_training_data(plant, seeds, n_train)
+    norm = plant.normaliser
+    U, TH = norm.u_to_unit(u), norm.theta_to_unit(theta)
+    streams = pipeline.draw_streams(learner, seeds, n_train)
+    uplant = UnitPlant(plant, limiter=learner.limiter)
+    step = compile_function(learner.step, plant.device, "the eager step is timed")
+    step = step or learner.step
+    ts = torch.arange(n_train, dtype=learner.dtype)
+    check = {"next": t0, "keys": set()}
+
+    def run(a: int, b: int) -> None:
+        for t in range(a, b):  # fit's loop: the host-side checks between chunks
+            if t >= check["next"]:
+                check["next"] = t + max(1, learner.prepare_chunk(t, n_train - t))
+                check["keys"].add(learner.shape_key())
+            step(ts[t], U[:, t], TH[:, t], uplant, **{k: v[:, t] for k, v in streams.items()})
+
+    c0 = time.perf_counter()
+    run(t0, t0 + 1)
+    print(f"{learner.name}, {n} seed(s), window {getattr(learner, 'slots', '-')}: first call (compile) "
+          f"{time.perf_counter() - c0:.1f} s")
+    per = args.steps // args.blocks
+    ms = []
+    for k in range(args.blocks):
+        a = t0 + 1 + k * per
+        c0 = time.process_time()
+        run(a, a + per)
+        ms.append((time.process_time() - c0) / per * 1e3)
+    print(f"ms per step (process CPU time, {per} steps a block): {', '.join(f'{x:.3f}' for x in ms)}; "
+          f"min {min(ms):.3f}" + (f" ({len(check['keys'])} shapes: a block recompiled)" if len(check["keys"]) > 1 else ""))
+    if args.profile:
+        from torch.profiler import ProfilerActivity, profile
+
+        a = t0 + 1 + args.blocks * per
+        with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
+            run(a, a + 300)
+        print(prof.key_averages(group_by_input_shape=True).table(sort_by="self_cpu_time_total", row_limit=30))
+
+
+if __name__ == "__main__":
+    main()
