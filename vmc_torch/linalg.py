@@ -24,8 +24,10 @@ SPD_PIVOT_FLOOR = 1e-30
 def written_out(batch: int) -> bool:
     """Whether an op over `batch` small items takes its written-out form (this module's solve, the
     plant's forward kinematics by joint, sc's quadratic features): under torch.compile and for at
-    least UNROLL_MIN_BATCH items; for fewer, the fixed cost of the extra kernels outweighs the
-    saving (sc, one seed: 35.6 -> 41.5 s with the written-out FK and features, measured)."""
+    least UNROLL_MIN_BATCH items.  The threshold keeps one seed's compile short and its compiled
+    figures as they were; per step the written-out forms win there too (scripts/bench_step.py,
+    one seed late in training: 0.62 ms, 0.54 with the FK and features written out, 0.47 with the
+    solve as well; README, Speed)."""
     return torch.compiler.is_compiling() and batch >= UNROLL_MIN_BATCH
 
 
