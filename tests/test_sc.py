@@ -492,6 +492,18 @@ def test_compact_drops_empty_slots_and_answers_the_same(plant, trained):
         assert torch.equal(a.theta, b.theta) and torch.equal(a.v, b.v)
 
 
+def test_candidates_in_target_blocks_are_the_whole_batch(trained):
+    """sc's candidates compute the models' offsets in blocks of QUERY_BLOCK targets eagerly
+    (memory); 200 targets in blocks of 32 (the last short) give the one-block answer bit for bit."""
+    lr, u = trained
+    whole = lr.with_options()
+    whole.QUERY_BLOCK = u.shape[1]
+    assert u.shape[1] % lr.QUERY_BLOCK != 0
+    (a, _), (b, _) = lr.candidates(u), whole.candidates(u)
+    assert torch.equal(a.theta0, b.theta0) and torch.equal(a.mask, b.mask)
+    assert not torch.equal(a.theta0, a.theta_centre)  # the offsets were applied
+
+
 def test_isolated_evaluation_sharded_over_processes_is_identical(plant, trained):
     """pipeline.evaluate_isolated(workers=2) (two forked processes, a shard of the seeds each)
     gives every error tensor of the one-process run, bit for bit, seeds in order."""

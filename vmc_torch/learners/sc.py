@@ -494,7 +494,7 @@ class RedundantSOM(SubclusterSOM):
             mask = mask & (err <= self.max_error_ratio * best)
         offset = c.theta0 - c.theta_centre
         if self.quadratic:  # Eq. (23) to second order around the anchor
-            offset = _mv(self.state["M"][idx, mu], quad_features(self.E, u.unsqueeze(-2) - v_anchor))
+            offset = self._model_offsets(mu, quad_features(self.E, u.unsqueeze(-2) - v_anchor))
         elif self.anchor:  # Eq. (23) around the anchor v^j instead of w_mu
             offset = _mv(c.A, u.unsqueeze(-2) - v_anchor)
         theta0 = c.theta_centre + offset
@@ -504,6 +504,20 @@ class RedundantSOM(SubclusterSOM):
             theta0 = c.theta_centre + self.limit_scaled(c.theta_centre, offset)
         A_fine = self.state["Af"][idx, mu] if self.fine_jacobian else c.A  # the map of the fine steps
         return Candidates(c.theta_centre, theta0, A_fine, mask, c.cond, c.theta_current), mu
+
+    QUERY_BLOCK = 32  # targets a block in `_model_offsets` (eager): 20 seeds x 32 x 50 slots = 7 MB of models
+
+    def _model_offsets(self, mu: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        """M f for every candidate: the winners' models M [S, T, C, 6, 14] (gathered) times
+        features [S, T, C, 14] -> [S, T, C, 6].  Eagerly in blocks of QUERY_BLOCK targets: the
+        whole gather is ~135 MB a chunk of 8,192 seed-targets, freshly allocated and page-faulted
+        each time; blocks reuse memory (the same products, bit for bit; 2x faster measured)."""
+        idx = self.seeds.view(-1, 1)
+        M = self.state["M"]
+        if torch.compiler.is_compiling() or mu.shape[1] <= self.QUERY_BLOCK:
+            return _mv(M[idx, mu], features)
+        B = self.QUERY_BLOCK
+        return torch.cat([_mv(M[idx, mu[:, a:a + B]], features[:, a:a + B]) for a in range(0, mu.shape[1], B)], 1)
 
     def query(self, u: torch.Tensor, criterion="la", theta_current=None):
         """Eq. (27), with branch_anchor > 0 moved to the nearest anchor of the chosen branch (see
