@@ -144,7 +144,6 @@ def _step_matrices(A: torch.Tensor, types: Sequence[str]):
     return W, b
 
 
-
 class Robot:
     """A serial arm: pytorch-kinematics chain + fused position / Jacobian of the learned joints.
 
