@@ -9,6 +9,7 @@ graph holds sc_paper's and the plant's, through Learner.fit(compile=True) as tra
 import pytest
 import torch
 
+from vmc_torch import linalg
 from vmc_torch.learners import UnitPlant, build_learner
 from vmc_torch.learners.compiled import StepRunner, compile_support
 from vmc_torch.linalg import UNROLL_MIN_BATCH, register_compile_ops
@@ -70,11 +71,12 @@ def _assert_within_rounding(ref, got, perturbed):
 
 
 @pytest.mark.parametrize("name", LEARNERS)
-def test_step_is_one_graph_and_matches_eager(plant64, name):
+def test_step_is_one_graph_and_matches_eager(plant64, name, monkeypatch):
     """fullgraph=True raises on any graph break; 200 steps (several chunks and windows) agree to
-    1e-5 (2 seeds: below UNROLL_MIN_BATCH, sc solves by LAPACK as eagerly; the written-out solve
-    has its own test below)."""
+    1e-5 with every op in its eager form (UNROLL_MIN_BATCH out of reach: sc solves by LAPACK, the
+    FK is the fused one); the written-out forms have their own test below."""
     torch._dynamo.reset()
+    monkeypatch.setattr(linalg, "UNROLL_MIN_BATCH", 10**9)
     lr_e, up, U, TH, st = _setup(plant64, name)
     ref = _train(lr_e, up, U, TH, st, lr_e.step)
     lr_c, up, U, TH, st = _setup(plant64, name)
@@ -126,20 +128,26 @@ def test_compiled_symmetric_products_are_the_definition():
         torch._dynamo.reset()
 
 
-def test_sc_step_with_the_written_out_solve_matches_eager(plant64):
-    """8 seeds x a 16-slot window reach UNROLL_MIN_BATCH: the compiled step solves the RLS with
-    vmc_torch.linalg's written-out Cholesky (and runs the plant's FK by joint, sc's quadratic
-    features written out) and still trains to the eager state (to rounding)."""
+@pytest.mark.parametrize("name", ("sc_paper", "sc"))
+def test_step_with_the_written_out_forms_matches_eager(plant64, name):
+    """2 seeds x a 16-slot window reach UNROLL_MIN_BATCH: the compiled step runs the plant's FK by
+    joint (and sc solves the RLS with vmc_torch.linalg's written-out Cholesky, its quadratic
+    features written out) and still trains to the eager state: sc_paper to 1e-5, sc to rounding
+    (its quadratic RLS amplifies it, see the inductor test below)."""
     torch._dynamo.reset()
     register_compile_ops()
-    lr_e, up, U, TH, st = _setup(plant64, "sc", S=8)
+    lr_e, up, U, TH, st = _setup(plant64, name)
     ref = _train(lr_e, up, U, TH, st, lr_e.step)
     assert lr_e.n_seeds * lr_e.slots >= UNROLL_MIN_BATCH
-    lr_c, up, U, TH, st = _setup(plant64, "sc", S=8)
+    lr_c, up, U, TH, st = _setup(plant64, name)
     got = _train(lr_c, up, U, TH, st, torch.compile(lr_c.step, fullgraph=True, dynamic=False, backend="aot_eager"))
-    lr_p, up, U, TH, st = _setup(plant64, "sc", S=8)
+    assert any((ref[k] != got[k]).any() for k in ref if ref[k].is_floating_point()), \
+        "the compiled step computed as eagerly, bit for bit: the written-out forms were not taken"
+    if name == "sc_paper":
+        _assert_close(ref, got)
+        return
+    lr_p, up, U, TH, st = _setup(plant64, name)
     _assert_within_rounding(ref, got, _train(lr_p, up, U * (1 + 1e-15), TH, st, lr_p.step))
-    assert any((ref[k] != got[k]).any() for k in ("A", "M")), "the compiled step solved as LAPACK does, bit for bit"
 
 
 @pytest.mark.skipif(compile_support("cpu") is not None, reason=f"inductor cannot compile here: {compile_support('cpu')}")

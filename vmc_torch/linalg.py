@@ -12,10 +12,11 @@ from __future__ import annotations
 
 import torch
 
-# the written-out solve saves ~0.9 us a matrix a step but costs ~9 s more to compile a graph (sc,
-# this CPU): it pays for a shard of 10 seeds x 48 slots (0.4 ms a step), not for one seed's 48
-# matrices on a cold cache (2 s over 50,000 steps), so smaller batches stay with LAPACK
-UNROLL_MIN_BATCH = 128
+# the written-out forms cost compile time (a cold one-seed sc run: 133 s against 80 s; inductor's
+# cache keeps it) and save it per step (one seed late in training: 0.58 -> 0.43 ms, this CPU);
+# below 32 items stay eager-form: ksom's step (one configuration per seed) for up to 31 seeds a
+# process, and sc's first 16-slot windows of one seed
+UNROLL_MIN_BATCH = 32
 # Cholesky of a matrix that rounding made non-positive: the pivot is floored here instead of
 # becoming NaN (LAPACK would stop and leave garbage); an RLS R carries a ridge, so it never binds
 SPD_PIVOT_FLOOR = 1e-30
@@ -24,10 +25,7 @@ SPD_PIVOT_FLOOR = 1e-30
 def written_out(batch: int) -> bool:
     """Whether an op over `batch` small items takes its written-out form (this module's solve, the
     plant's forward kinematics by joint, sc's quadratic features): under torch.compile and for at
-    least UNROLL_MIN_BATCH items.  The threshold keeps one seed's compile short and its compiled
-    figures as they were; per step the written-out forms win there too (scripts/bench_step.py,
-    one seed late in training: 0.62 ms, 0.54 with the FK and features written out, 0.47 with the
-    solve as well; README, Speed)."""
+    least UNROLL_MIN_BATCH items (scripts/bench_step.py, README, Speed)."""
     return torch.compiler.is_compiling() and batch >= UNROLL_MIN_BATCH
 
 
