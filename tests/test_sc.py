@@ -492,16 +492,23 @@ def test_compact_drops_empty_slots_and_answers_the_same(plant, trained):
         assert torch.equal(a.theta, b.theta) and torch.equal(a.v, b.v)
 
 
-def test_candidates_in_target_blocks_are_the_whole_batch(trained):
-    """sc's candidates compute the models' offsets in blocks of QUERY_BLOCK targets eagerly
-    (memory); 200 targets in blocks of 32 (the last short) give the one-block answer bit for bit."""
+def test_queries_in_target_blocks_are_the_whole_batch(trained):
+    """Eager queries run in blocks of QUERY_BLOCK targets (memory); 200 targets in blocks of 32
+    (the last short) give the one-block answers bit for bit: ranked (3 deep, every criterion's
+    theta0, A, valid) and query_local (theta0, A and the model Jacobian at a point)."""
     lr, u = trained
     whole = lr.with_options()
     whole.QUERY_BLOCK = u.shape[1]
     assert u.shape[1] % lr.QUERY_BLOCK != 0
-    (a, _), (b, _) = lr.candidates(u), whole.candidates(u)
-    assert torch.equal(a.theta0, b.theta0) and torch.equal(a.mask, b.mask)
-    assert not torch.equal(a.theta0, a.theta_centre)  # the offsets were applied
+    theta_c = torch.zeros(*u.shape[:2], 6, dtype=u.dtype)
+    for crit in ("la", "ma", "mc"):
+        for a, b in zip(lr.ranked(u, crit, theta_c, 3), whole.ranked(u, crit, theta_c, 3)):
+            assert torch.equal(a, b), crit
+    (ta, Aa, ja), (tb, Ab, jb) = lr.query_local(u, "la", theta_c), whole.query_local(u, "la", theta_c)
+    assert torch.equal(ta, tb) and torch.equal(Aa, Ab) and torch.equal(ja(u * 0.9), jb(u * 0.9))
+    c, mu = lr.candidates(u)
+    assert not torch.equal(c.theta0, c.theta_centre)  # the offsets were applied
+    assert torch.equal(c.A, lr.state["A"][lr.seeds.view(-1, 1), mu])  # gather_neuron: the advanced index
 
 
 def test_isolated_evaluation_sharded_over_processes_is_identical(plant, trained):

@@ -478,9 +478,8 @@ class RedundantSOM(SubclusterSOM):
 
     def candidates(self, u: torch.Tensor, theta_current=None):
         c, mu = super().candidates(u, theta_current)
-        idx = self.seeds.view(-1, 1)
         mask = self.trained_only(c.mask, mu)
-        v_anchor = self.state["v"][idx, mu]  # [S, T, C, 4]
+        v_anchor = self.gather_neuron("v", mu)  # [S, T, C, 4]
         if self.anchor_radius > 0 and self.anchor:  # the linearisation is good near its anchor only
             d = (u.unsqueeze(-2) - v_anchor).norm(dim=-1)  # [S, T, C]
             nearest = torch.where(mask, d, torch.full_like(d, float("inf"))).amin(-1, keepdim=True)
@@ -489,12 +488,12 @@ class RedundantSOM(SubclusterSOM):
             best = torch.where(mask, c.cond, torch.full_like(c.cond, float("inf"))).amin(-1, keepdim=True)
             mask = mask & (c.cond <= self.max_cond_ratio * best)
         if self.max_error_ratio > 0 and self.track_error > 0:  # only sub-clusters that landed well in training
-            err = self.state["err"][idx, mu]
+            err = self.gather_neuron("err", mu)
             best = torch.where(mask, err, torch.full_like(err, float("inf"))).amin(-1, keepdim=True)
             mask = mask & (err <= self.max_error_ratio * best)
         offset = c.theta0 - c.theta_centre
         if self.quadratic:  # Eq. (23) to second order around the anchor
-            offset = self._model_offsets(mu, quad_features(self.E, u.unsqueeze(-2) - v_anchor))
+            offset = _mv(self.gather_neuron("M", mu), quad_features(self.E, u.unsqueeze(-2) - v_anchor))
         elif self.anchor:  # Eq. (23) around the anchor v^j instead of w_mu
             offset = _mv(c.A, u.unsqueeze(-2) - v_anchor)
         theta0 = c.theta_centre + offset
@@ -502,22 +501,8 @@ class RedundantSOM(SubclusterSOM):
             inside = mask & (theta0.abs() <= 1).all(-1)
             mask = torch.where(inside.any(-1, keepdim=True), inside, mask)
             theta0 = c.theta_centre + self.limit_scaled(c.theta_centre, offset)
-        A_fine = self.state["Af"][idx, mu] if self.fine_jacobian else c.A  # the map of the fine steps
+        A_fine = self.gather_neuron("Af", mu) if self.fine_jacobian else c.A  # the map of the fine steps
         return Candidates(c.theta_centre, theta0, A_fine, mask, c.cond, c.theta_current), mu
-
-    QUERY_BLOCK = 32  # targets a block in `_model_offsets` (eager): 20 seeds x 32 x 50 slots = 7 MB of models
-
-    def _model_offsets(self, mu: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
-        """M f for every candidate: the winners' models M [S, T, C, 6, 14] (gathered) times
-        features [S, T, C, 14] -> [S, T, C, 6].  Eagerly in blocks of QUERY_BLOCK targets: the
-        whole gather is ~135 MB a chunk of 8,192 seed-targets, freshly allocated and page-faulted
-        each time; blocks reuse memory (the same products, bit for bit; 2x faster measured)."""
-        idx = self.seeds.view(-1, 1)
-        M = self.state["M"]
-        if torch.compiler.is_compiling() or mu.shape[1] <= self.QUERY_BLOCK:
-            return _mv(M[idx, mu], features)
-        B = self.QUERY_BLOCK
-        return torch.cat([_mv(M[idx, mu[:, a:a + B]], features[:, a:a + B]) for a in range(0, mu.shape[1], B)], 1)
 
     def query(self, u: torch.Tensor, criterion="la", theta_current=None):
         """Eq. (27), with branch_anchor > 0 moved to the nearest anchor of the chosen branch (see
@@ -530,11 +515,15 @@ class RedundantSOM(SubclusterSOM):
     def query_local(self, u: torch.Tensor, criterion="la", theta_current=None):
         """quadratic: `query`'s answer and the chosen sub-cluster's model Jacobian as a function of
         the image: -> (theta0 [S, T, 6], A [S, T, 6, 4], jacobian_at(v [S, T, 4]) -> [S, T, 6, 4])."""
+        theta0, A, M, v_anchor = self.by_target_blocks(lambda ub, tb: self._local(ub, criterion, tb), u, theta_current, 1)
+        return theta0, A, lambda v: quad_jacobian(self.E, M, v - v_anchor)
+
+    def _local(self, u, criterion, theta_current):
         c, mu = self.candidates(u, theta_current)
         beta = choose(c, criterion)  # as ranked(.., 1)[0]: the query's choice
         idx = self.seeds.view(-1, 1)
         M, v_anchor = self.state["M"][idx, mu, beta], self.state["v"][idx, mu, beta]  # [S, T, 6, 14], [S, T, 4]
-        return self.pick(c.theta0, beta), self.pick(c.A, beta), lambda v: quad_jacobian(self.E, M, v - v_anchor)
+        return self.pick(c.theta0, beta), self.pick(c.A, beta), M, v_anchor
 
     def branch_nearest(self, u: torch.Tensor, theta_ref: torch.Tensor, A_ref: torch.Tensor, chunk: int = 256):
         """The criterion chose a branch (its coarse output theta_ref [S, T, 6]); the same branch is

@@ -254,9 +254,28 @@ class SubclusterSOM(Learner):
         theta0, A, _ = self.ranked(u, criterion, theta_current, 1)
         return theta0[0], A[0]
 
+    QUERY_BLOCK = 32  # targets a block in an eager query: 20 seeds x 32 x 50 slots = 7 MB of models
+
+    def by_target_blocks(self, answer, u: torch.Tensor, theta_current: Optional[torch.Tensor], dim: int):
+        """answer(u, theta_current) -> a tuple of tensors, eagerly in blocks of QUERY_BLOCK targets
+        (u [S, T, 4], theta_current [S, T, 6] or None), each output concatenated along `dim` (its
+        target axis).  A query's candidates are [S, T, C, ...]: for a whole chunk (8,192 seed-
+        targets) each of its temporaries is freshly allocated and page-faulted (the models M alone
+        ~135 MB); blocks reuse memory and stay in cache.  Every op is per target: the same answers,
+        bit for bit.  Compiled, one block."""
+        T, B = u.shape[1], self.QUERY_BLOCK
+        if torch.compiler.is_compiling() or T <= B:
+            return answer(u, theta_current)
+        part = lambda x, a: None if x is None else x[:, a:a + B]
+        parts = [answer(u[:, a:a + B], part(theta_current, a)) for a in range(0, T, B)]
+        return tuple(torch.cat(x, dim) for x in zip(*parts))
+
     def ranked(self, u: torch.Tensor, criterion: Criterion, theta_current: Optional[torch.Tensor], n: int):
         """The criterion's n best candidates of the winner, best first: theta0 [n, S, T, 6],
         A [n, S, T, 6, 4], valid [n, S, T] (False where the neuron has fewer live candidates)."""
+        return self.by_target_blocks(lambda ub, tb: self._ranked(ub, criterion, tb, n), u, theta_current, 2)
+
+    def _ranked(self, u: torch.Tensor, criterion: Criterion, theta_current: Optional[torch.Tensor], n: int):
         c, _ = self.candidates(u, theta_current)
         slots = torch.arange(self.capacity, device=self.device)
         mask, out = c.mask, []
