@@ -46,29 +46,30 @@ def solve_spd_right(R: torch.Tensor, Q: torch.Tensor) -> torch.Tensor:
 
 def solve_spd_right_unrolled(R: torch.Tensor, Q: torch.Tensor) -> torch.Tensor:
     """`solve_spd_right` written out: R = L L^T column by column, then L y = q and L^T a = y for
-    the k rows q of Q at once. Every op is pointwise over the batch, on a column [F, ...] or an
-    entry [...] (for a fixed, small F: F^2 / 2 column ops and k-vector ops, no loop over the batch)."""
+    the k rows q of Q at once. Every op is pointwise over the batch, on the lower part of a column
+    [F - j, ...] or an entry [...] (for a fixed, small F: F^2 / 2 column ops and k-vector ops, no
+    loop over the batch)."""
     F = R.shape[-1]
     R, Q = batch_inner(R), batch_inner(Q)  # [F, F, ...], [k, F, ...]: each entry a contiguous [...]
-    below = torch.arange(F, device=R.device).view(F, *([1] * (R.dim() - 2)))  # row index of a column
-    L, inv_diag = [], []  # the columns of L, [F, ...] (0 above the diagonal); 1 / L[j, j], [...]
-    for j in range(F):  # column j: R[:, j] - sum_k<j L[:, k] L[j, k], over L[j, j]
-        s = R[:, j]
+    col, inv_diag = [], []  # column j of L from the diagonal down, [F - j, ...]; 1 / L[j, j], [...]
+    for j in range(F):  # column j: R[j:, j] - sum_k<j L[j:, k] L[j, k], over L[j, j]
+        s = R[j:, j]
         for k in range(j):
-            s = s - L[k] * L[k][j]
-        inv_diag.append(torch.rsqrt(s[j].clamp_min(SPD_PIVOT_FLOOR)))
-        L.append(torch.where(below >= j, s * inv_diag[j], 0.0))
+            s = s - col[k][j - k:] * col[k][j - k]
+        inv_diag.append(torch.rsqrt(s[0].clamp_min(SPD_PIVOT_FLOOR)))
+        col.append(s * inv_diag[j])
+    L = lambda i, k: col[k][i - k]  # L[i, k] for i >= k (the entries above the diagonal are never read)
     y = []
     for i in range(F):  # forward: L y = q (q = Q[:, i], the k rows at once: [k, ...])
         s = Q[:, i]
         for k in range(i):
-            s = s - L[k][i] * y[k]
+            s = s - L(i, k) * y[k]
         y.append(s * inv_diag[i])
     a = [None] * F
     for i in reversed(range(F)):  # back: L^T a = y
         s = y[i]
         for k in range(i + 1, F):
-            s = s - L[i][k] * a[k]
+            s = s - L(k, i) * a[k]
         a[i] = s * inv_diag[i]
     return torch.stack(a, dim=1).movedim((0, 1), (-2, -1))  # [k, F, ...] -> [..., k, F]
 
