@@ -205,10 +205,10 @@ class Learner:
         """state[key][s, mu[s, ...]]: mu [S, ...] -> [S, ..., *rest].  Eagerly an index_select of
         whole neurons' rows from the [S * L, *rest] view (a row copy each: 2x the advanced index's
         speed on a query's [S, T, C, 6, 14] models; the same values)."""
-        x = self.state[key]
+        x, idx = self.state[key], self.seeds.view(-1, *([1] * (mu.dim() - 1)))
         if torch.compiler.is_compiling() or not x.is_contiguous():
-            return x[self.seeds.view(-1, *([1] * (mu.dim() - 1))), mu]
-        rows = (mu + x.shape[1] * self.seeds.view(-1, *([1] * (mu.dim() - 1)))).reshape(-1)
+            return x[idx, mu]
+        rows = (mu + x.shape[1] * idx).reshape(-1)
         return x.view(-1, *x.shape[2:]).index_select(0, rows).view(*mu.shape, *x.shape[2:])
 
     # ------------------------------------------------------------------ training

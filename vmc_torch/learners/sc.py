@@ -542,13 +542,12 @@ class RedundantSOM(SubclusterSOM):
         mu = self.winner_live(u)  # [S, T]
         S, T = mu.shape
         gam = nbr[mu]  # [S, T, M]
-        idx = self.seeds.view(-1, 1, 1)
-        count = self.state["count"][idx, gam]  # [S, T, M]
+        count = self.gather_neuron("count", gam)  # [S, T, M]
         live = (torch.arange(self.capacity, device=self.device) < count.unsqueeze(-1)) & nbr_ok[mu].unsqueeze(-1)
         if self.min_moves > 0:
-            live = live & (self.state["pairs"][idx, gam] >= self.min_moves)
+            live = live & (self.gather_neuron("pairs", gam) >= self.min_moves)
         flat = lambda x: x.reshape(S, T, -1, *x.shape[4:])  # [S, T, M, C, ...] -> [S, T, M*C, ...]
-        d = (u[:, :, None, None] - self.state["v"][idx, gam]).norm(dim=-1).masked_fill(~live, float("inf"))
+        d = (u[:, :, None, None] - self.gather_neuron("v", gam)).norm(dim=-1).masked_fill(~live, float("inf"))
         k = min(self.branch_pool, d.shape[2] * d.shape[3])
         dk, pick = flat(d).topk(k, dim=-1, largest=False)  # [S, T, k]
         ncap = self.capacity

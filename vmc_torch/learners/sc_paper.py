@@ -299,11 +299,12 @@ class SubclusterSOM(Learner):
         mu = self.winner_live(u)  # [S, T]
         nbr, nbr_ok = self._neighbours(radius)  # [L, M], [L, M]
         gam = nbr[mu]  # [S, T, M]
-        ok = nbr_ok[mu] & (self.state["count"][self.seeds.view(-1, 1, 1), gam] > 0)
+        count = self.gather_neuron("count", gam)  # [S, T, M]
+        ok = nbr_ok[mu] & (count > 0)
         S, T, M = gam.shape
         idx = self.seeds.view(-1, 1, 1)
-        th = self.state["theta"][idx, gam]  # [S, T, M, C, 6]
-        mask = torch.arange(self.capacity, device=self.device) < self.state["count"][idx, gam].unsqueeze(-1)
+        th = self.gather_neuron("theta", gam)  # [S, T, M, C, 6]
+        mask = torch.arange(self.capacity, device=self.device) < count.unsqueeze(-1)
         tc = None if theta_current is None else theta_current.unsqueeze(2).expand(S, T, M, -1)
         c = Candidates(th, th, None, mask, self.cond()[idx, gam], tc)
         beta = choose(c, criterion)  # [S, T, M]
@@ -315,7 +316,7 @@ class SubclusterSOM(Learner):
         d2 = self.lattice.dist2[mu.unsqueeze(-1), gam]  # [S, T, M]
         h = torch.exp(-d2 / sigma ** 2) * similar
         h = h / h.sum(-1, keepdim=True)
-        w_g = self.state["w"][idx, gam]  # [S, T, M, 4]
+        w_g = self.gather_neuron("w", gam)  # [S, T, M, 4]
         theta0 = (h.unsqueeze(-1) * (th_b + _mv(A_b, u.unsqueeze(2) - w_g))).sum(2)  # Eq. (32)
         A_avg = (h[..., None, None] * A_b).sum(2)  # the fine-move map of Eq. (33)
         return theta0, A_avg
