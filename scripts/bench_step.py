@@ -9,7 +9,8 @@ for the same code); this moves by a few per cent.
 The learner (the first --seeds networks of the checkpoint, all by default) goes on training from
 step --t (default 80 % of n_train) on its own seeds' data and random streams, one torch thread,
 the step compiled as `fit` compiles it (vmc_torch.learners.compiled). After one call that
-compiles, --blocks blocks of --steps / --blocks steps are timed; it prints the ms per step of each
+compiles (--warmup steps: every window shape a step takes late in training), --blocks blocks of
+--steps / --blocks steps are timed; it prints the ms per step of each
 block (process CPU time) and their minimum. --profile adds torch.profiler's table over 300 more
 steps (the graph's kernels show with inductor's `cpp.enable_kernel_profile` and no cpp_wrapper).
 """
@@ -31,6 +32,7 @@ def main(argv=None) -> None:
     ap.add_argument("--seeds", type=int, default=0, help="the first n networks (0: all)")
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--blocks", type=int, default=3)
+    ap.add_argument("--warmup", type=int, default=300, help="steps run (and compiled) before the timed blocks")
     ap.add_argument("--t", type=int, default=-1, help="the step training resumes from (-1: 80 %% of n_train)")
     ap.add_argument("--profile", action="store_true")
     args = ap.parse_args(argv)
@@ -44,7 +46,7 @@ def main(argv=None) -> None:
     seeds = loaded.meta["seeds"][:n]
     n_train = learner.n_train
     t0 = int(0.8 * n_train) if args.t < 0 else args.t
-    if not 0 <= t0 < n_train - args.steps - 301:
+    if not 0 <= t0 < n_train - args.warmup - args.steps - 301:
         raise SystemExit(f"--t {t0} with --steps {args.steps} does not fit in n_train {n_train}")
     theta, _, u = pipeline.make_training_data(plant, seeds, n_train)
     norm = plant.normaliser
@@ -54,32 +56,35 @@ def main(argv=None) -> None:
     step = compile_function(learner.step, plant.device, "the eager step is timed")
     step = step or learner.step
     ts = torch.arange(n_train, dtype=learner.dtype)
-    check = {"next": t0, "keys": set()}
+    check = {"next": t0, "keys": set(), "new": 0}
 
     def run(a: int, b: int) -> None:
-        for t in range(a, b):  # fit's loop: the host-side checks between chunks
+        for t in range(a, b):  # fit's loop: the host-side checks between chunks, run_step's look-ahead
             if t >= check["next"]:
                 check["next"] = t + max(1, learner.prepare_chunk(t, n_train - t))
-                check["keys"].add(learner.shape_key())
-            step(ts[t], U[:, t], TH[:, t], uplant, **{k: v[:, t] for k, v in streams.items()})
+            key = learner.shape_key()
+            check["new"] += key not in check["keys"]
+            check["keys"].add(key)
+            learner.run_step(step, ts[t], U[:, t], TH[:, t], uplant, U[:, t + 1], **{k: v[:, t] for k, v in streams.items()})
 
     c0 = time.perf_counter()
-    run(t0, t0 + 1)
-    print(f"{learner.name}, {n} seed(s), window {getattr(learner, 'slots', '-')}: first call (compile) "
-          f"{time.perf_counter() - c0:.1f} s")
+    run(t0, t0 + args.warmup)
+    print(f"{learner.name}, {n} seed(s), chunk window {getattr(learner, 'slots', '-')}: {args.warmup} first steps "
+          f"(compiling {len(check['keys'])} shape(s)) {time.perf_counter() - c0:.1f} s")
     per = args.steps // args.blocks
     ms = []
+    check["new"] = 0
     for k in range(args.blocks):
-        a = t0 + 1 + k * per
+        a = t0 + args.warmup + k * per
         c0 = time.process_time()
         run(a, a + per)
         ms.append((time.process_time() - c0) / per * 1e3)
     print(f"ms per step (process CPU time, {per} steps a block): {', '.join(f'{x:.3f}' for x in ms)}; "
-          f"min {min(ms):.3f}" + (f" ({len(check['keys'])} shapes: a block recompiled)" if len(check["keys"]) > 1 else ""))
+          f"min {min(ms):.3f}" + (f" ({check['new']} new shape(s) in the blocks: they recompiled)" if check["new"] else ""))
     if args.profile:
         from torch.profiler import ProfilerActivity, profile
 
-        a = t0 + 1 + args.blocks * per
+        a = t0 + args.warmup + args.blocks * per
         with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
             run(a, a + 300)
         print(prof.key_averages(group_by_input_shape=True).table(sort_by="self_cpu_time_total", row_limit=30))

@@ -37,12 +37,13 @@ def _setup(plant, name, S=2, n=N_STEPS, **options):
 
 
 def _train(lr, up, U, TH, streams, step):
-    """fit's loop (prepare_chunk between chunks), with a given step callable."""
+    """fit's loop (prepare_chunk between chunks, run_step's look-ahead), with a given step callable."""
     N, t, nxt = U.shape[1], 0, 0
     while t < N:
         if t == nxt:
             nxt = t + max(1, lr.prepare_chunk(t, N - t))
-        step(torch.tensor(float(t), dtype=lr.dtype), U[:, t], TH[:, t], up, **{k: v[:, t] for k, v in streams.items()})
+        lr.run_step(step, torch.tensor(float(t), dtype=lr.dtype), U[:, t], TH[:, t], up, U[:, min(t + 1, N - 1)],
+                    **{k: v[:, t] for k, v in streams.items()})
         t += 1
     return lr.state
 

@@ -13,7 +13,7 @@ from vmc_torch.lattice import Lattice
 from vmc_torch.errors import ConfigError
 from vmc_torch.learners import KSOM, SubclusterSOM, UnitPlant, build_learner
 from vmc_torch.plant import Plant
-from vmc_torch.pipeline import make_training_data, seed_generators
+from vmc_torch.pipeline import draw_streams, make_training_data, seed_generators
 
 F64 = torch.float64
 SCHED = {"eta_w": [0.5, 0.1], "eta_t": [0.5, 0.2], "eta_a": [0.9, 0.5], "sigma": [1.0, 0.3]}
@@ -342,6 +342,44 @@ def test_subcluster_growth_keeps_data(plant, data_pairs):
         for lr in (small, big):
             assert int(torch.count_nonzero(lr.state[k][:, :, C:])) == 0
     torch.testing.assert_close(small.state["A0"], big.state["A0"], rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("name", ["sc_paper", "sc"])
+def test_step_window_from_the_next_winner_changes_nothing(plant, name):
+    """On a CPU each step reads and writes only the slots its winner can use: the step before looked
+    ahead to this sample's winner (count + 1, a multiple of SLOT_STEP, inside the chunk's window).
+    The state is bit for bit that of steps on the chunk's window, every step's window held its
+    winner's count + 1, and the windows were smaller than the chunk's."""
+    S, n = 2, 800
+    seeds = list(range(S))
+    theta, _, u = make_training_data(plant, seeds, n)
+    U, TH = plant.normaliser.u_to_unit(u), plant.normaliser.theta_to_unit(theta)
+    states, used = [], []
+    for look in (True, False):
+        lr = build_learner(name, S, n, plant.n_joints, "cpu", F64, lattice=[3, 3, 3])
+        lr.init_state(seed_generators(seeds, "cpu", 0))
+        assert lr.looks_ahead()  # a CPU learner looks ahead
+        if not look:
+            lr.looks_ahead = lambda: False
+        windows, step = [], lr.step
+
+        def spy(t, u_t, theta_t, plant_, lr=lr, windows=windows, step=step, **kw):
+            N = lr.state["count"][lr.seeds, lr.winner(u_t.unsqueeze(1))[:, 0]]  # this step's winners' counts
+            windows.append((lr.slot_window, lr.slots, int(N.max()) + 1))
+            return step(t, u_t, theta_t, plant_, **kw)
+
+        lr.step = spy
+        lr.fit(U, TH, UnitPlant(plant, limiter=lr.limiter), streams=draw_streams(lr, seeds, n))
+        states.append(lr.state)
+        used.append(windows)
+    assert states[0].keys() == states[1].keys()
+    for k in states[0]:
+        assert torch.equal(states[0][k], states[1][k]), k
+    assert all(need <= w <= chunk for w, chunk, need in used[0])
+    assert all(w == chunk for w, chunk, _ in used[1])
+    narrower = sum(w < chunk for w, chunk, _ in used[0])
+    assert narrower > n // 4, f"only {narrower} of {n} steps ran on a window narrower than the chunk's"
+    assert max(need for _, _, need in used[0]) > SubclusterSOM.SLOT_STEP  # several window sizes met
 
 
 def test_subcluster_grow_pads_only():

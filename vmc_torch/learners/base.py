@@ -217,6 +217,28 @@ class Learner:
         neighbourhood window).  Default: all."""
         return remaining
 
+    def looks_ahead(self) -> bool:
+        """Whether `step` takes the next sample (u_next [S, 4]) and returns what the next step
+        needs ("next_needs"), which `run_step` hands to `next_window` between the steps.  Default: no."""
+        return False
+
+    def next_window(self, needs: torch.Tensor) -> None:
+        """Host side, between two steps: size the next step from this step's "next_needs"."""
+
+    def end_lookahead(self) -> None:
+        """Forget what the last step looked ahead to (the next step is not the sample it saw)."""
+
+    def run_step(self, step: Callable, t, u_t, theta_t, plant: UnitPlant, u_next: torch.Tensor,
+                 **streams) -> Dict[str, torch.Tensor]:
+        """One step as `fit` runs it (step: self.step or its compiled form), with the host-side
+        work between steps where the learner looks ahead; u_next [S, 4]: the next sample (the
+        last step: any)."""
+        if not self.looks_ahead():
+            return step(t, u_t, theta_t, plant, **streams)
+        out = dict(step(t, u_t, theta_t, plant, u_next=u_next, **streams))
+        self.next_window(out.pop("next_needs"))
+        return out
+
     @torch.no_grad()
     def fit(self, u_train: torch.Tensor, theta_train: torch.Tensor, plant: UnitPlant,
             x_train: Optional[torch.Tensor] = None,
@@ -249,11 +271,12 @@ class Learner:
         stream_steps = {k: v.unbind(1) for k, v in streams.items()}
         outputs: List[Dict[str, torch.Tensor]] = []
         t, next_check = 0, 0
+        self.end_lookahead()  # the first step: the chunk's window (no step has looked ahead yet)
         while t < N:
             if t == next_check:
                 next_check = t + max(1, self.prepare_chunk(t + t_offset, N - t))
-            outputs.append(step(t_steps[t], u_steps[t], theta_steps[t], plant,
-                                **{k: v[t] for k, v in stream_steps.items()}))
+            outputs.append(self.run_step(step, t_steps[t], u_steps[t], theta_steps[t], plant, u_steps[min(t + 1, N - 1)],
+                                         **{k: v[t] for k, v in stream_steps.items()}))
             t += 1
             if progress is not None:
                 progress.update(1)
@@ -270,6 +293,7 @@ class Learner:
                         means["err_mm"] = 1000 * (x1 - x_train[:, window].transpose(0, 1)).norm(dim=-1).mean(0)
                     means.update({k: v.mean(0) for k, v in stats.items()})
                     on_log(t + t_offset, means)
+        self.end_lookahead()  # train_step and online learning size their steps by the chunk
         self.robot_moves_per_sample = robot_moves / max(N, 1)  # [S] robot moves per training sample
         self.compile_seconds = step.compile_seconds
         self.compiled = step.compiled

@@ -13,9 +13,13 @@ import torch
 
 from ..criteria import Candidates, Criterion, choose, condition_number
 from ..errors import ConfigError
+from ..linalg import UNROLL_MIN_BATCH
 from .base import Learner, SOMOptions, UnitPlant, broyden_update, per_seed, uniform
 
 A_INIT = ("nearest", "random")
+# where a step sizes the next one by its winner's bank (a host read between steps: free on a
+# CPU, a device sync elsewhere, which keeps the chunk's window)
+LOOKAHEAD_DEVICES = ("cpu",)
 
 
 def _mv(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
@@ -61,6 +65,7 @@ class SubclusterSOM(Learner):
         super().__init__(*args, **kwargs)
         self.capacity = int(self.options.capacity)  # grows with the banks
         self.slots = self.capacity  # the slot window a training step reads and writes (prepare_chunk)
+        self.step_slots: Optional[int] = None  # the next step's own window (next_window), <= slots
         self._cond: Optional[torch.Tensor] = None  # cache of cond(A) [S, L, C] for criterion mc
 
     def state_shapes(self):
@@ -71,6 +76,7 @@ class SubclusterSOM(Learner):
     def load_state_dict(self, state) -> None:
         super().load_state_dict(state)
         self.capacity = self.slots = self.state["theta"].shape[2]
+        self.step_slots = None
         self._cond = None
 
     def init_state(self, generators: List[torch.Generator]) -> None:
@@ -95,7 +101,8 @@ class SubclusterSOM(Learner):
         write only the first `slots` slots of the winner's bank: max(count) + MIN_HEADROOM rounded
         up to SLOT_STEP (at most C); every slot past it is empty for every neuron until the chunk
         ends, and a step leaves an empty slot as it is, so the result is the full-capacity step's.
-        One host sync per check."""
+        One host sync per check. Where the learner looks ahead, each step then narrows its own
+        window inside this one (next_window)."""
         most = int(self.state["count"].max())
         if self.capacity - most < self.MIN_HEADROOM:
             self.grow(max(self.capacity * 3 // 2, most + 2 * self.MIN_HEADROOM))
@@ -103,8 +110,33 @@ class SubclusterSOM(Learner):
         self.slots = min(self.capacity, -(-(most + self.MIN_HEADROOM) // step) * step)
         return min(remaining, self.slots - most)
 
+    def looks_ahead(self) -> bool:
+        return torch.device(self.device).type in LOOKAHEAD_DEVICES
+
+    def next_window(self, needs: torch.Tensor) -> None:
+        """The next step's window: its winner's count + 1 (room for Case I / II(c)), the largest over
+        the seeds, rounded up to SLOT_STEP, inside the chunk's; never below the window from which
+        the compiled step takes the written-out forms (linalg.UNROLL_MIN_BATCH): a window changes no
+        result, a form changes the rounding. Late in training the winners hold ~23 sub-clusters
+        while the largest bank holds ~50: 10 seeds mostly 32 or 48 slots instead of 64."""
+        step = self.SLOT_STEP
+        floor = -(-UNROLL_MIN_BATCH // (self.n_seeds * step)) * step
+        if self.slots <= floor:  # the chunk's window is smaller: it stays
+            self.step_slots = None
+            return
+        need = int(needs)  # the one host read between steps
+        self.step_slots = min(self.slots, max(floor, -(-need // step) * step))
+
+    def end_lookahead(self) -> None:
+        self.step_slots = None
+
+    @property
+    def slot_window(self) -> int:
+        """The slots this step reads and writes: its own window where the last step looked ahead."""
+        return self.step_slots or self.slots
+
     def shape_key(self):
-        return (super().shape_key(), self.slots)
+        return (super().shape_key(), self.slot_window)
 
     def compact(self) -> None:
         """Drop the bank slots no neuron uses (capacity -> the largest sub-cluster count): solving
@@ -116,6 +148,7 @@ class SubclusterSOM(Learner):
         for key in self.BANK:
             self.state[key] = self.state[key][:, :, :keep].contiguous()
         self.capacity = self.slots = keep
+        self.step_slots = None
         self._cond = None
 
     def grow(self, capacity: int) -> None:
@@ -134,10 +167,12 @@ class SubclusterSOM(Learner):
     # per-sub-cluster tensors [S, L, C, ...]: gathered for the winner, updated, written back
     BANK = ("theta", "A")
 
-    def step(self, t, u_t, theta_t, plant: UnitPlant, **streams) -> Dict[str, torch.Tensor]:
-        """One sample (u_t [S, 4], theta_t [S, 6], unit) per seed."""
+    def step(self, t, u_t, theta_t, plant: UnitPlant, u_next: Optional[torch.Tensor] = None,
+             **streams) -> Dict[str, torch.Tensor]:
+        """One sample (u_t [S, 4], theta_t [S, 6], unit) per seed; u_next [S, 4]: the next sample
+        (looks_ahead), whose winner's needs the step returns as "next_needs"."""
         lr = self.schedules.values(t)
-        W = self.slots  # the slot window of this chunk (prepare_chunk): C below reads W
+        W = self.slot_window  # the slot window of this step (prepare_chunk, next_window): C below reads W
         slot = torch.arange(W, device=self.device)  # [C]
         # step 3: clustering in the input space, Eqs. (6) and (13)
         mu = self.winner(u_t.unsqueeze(1))[:, 0]  # [S]
@@ -180,7 +215,10 @@ class SubclusterSOM(Learner):
         j = torch.where(create, N - 1, beta)
         # robot moves this sample cost: a coarse and a fine move for every sub-cluster (+ extra)
         moves = 2 * N.to(self.dtype) + extra_moves
-        return {"v1": v1[self.seeds, j], "x1": x1[self.seeds, j], "robot_moves": moves}
+        out = {"v1": v1[self.seeds, j], "x1": x1[self.seeds, j], "robot_moves": moves}
+        if u_next is not None:  # Eq. (6) for the next sample, on the weights and counts this step left
+            out["next_needs"] = self.gather_neuron("count", self.winner(u_next.unsqueeze(1))[:, 0]).amax() + 1
+        return out
 
     def new_subclusters(self, bank, new, mu, beta, N, u_t, theta_t) -> None:
         """Fill the slots `new` [S, C] (Case I / II(c)): theta = theta_t, A as `a_init` says."""
