@@ -58,14 +58,17 @@ def main(argv=None) -> None:
     ts = torch.arange(n_train, dtype=learner.dtype)
     check = {"next": t0, "keys": set(), "new": 0}
 
+    def keyed(*a, **k):  # the shape the step runs with (run_step has sized it)
+        key = learner.shape_key()
+        check["new"] += key not in check["keys"]
+        check["keys"].add(key)
+        return step(*a, **k)
+
     def run(a: int, b: int) -> None:
         for t in range(a, b):  # fit's loop: the host-side checks between chunks, run_step's look-ahead
             if t >= check["next"]:
                 check["next"] = t + max(1, learner.prepare_chunk(t, n_train - t))
-            key = learner.shape_key()
-            check["new"] += key not in check["keys"]
-            check["keys"].add(key)
-            learner.run_step(step, ts[t], U[:, t], TH[:, t], uplant, U[:, t + 1], **{k: v[:, t] for k, v in streams.items()})
+            learner.run_step(keyed, ts[t], U[:, t], TH[:, t], uplant, U[:, t + 1], **{k: v[:, t] for k, v in streams.items()})
 
     c0 = time.perf_counter()
     run(t0, t0 + args.warmup)

@@ -163,15 +163,43 @@ def test_fit_compiled_with_inductor_matches_eager(plant64, options):
     lr_e, up, U, TH, st = _setup(plant64, "sc", **options)
     lr_e.fit(U, TH, up, streams=st)
     lr_c, up, U, TH, st = _setup(plant64, "sc", **options)
+    from torch._dynamo.utils import counters
+
+    counters.clear()
     lr_c.fit(U, TH, up, streams=st, compile=True)
     assert lr_c.compiled, "fit(compile=True) fell back to the eager step"
     assert lr_c.compile_seconds > 0
+    # every graph dynamo made is a shape key the runner timed as compiling (none hid in train_seconds)
+    assert counters["stats"]["unique_graphs"] == lr_c.compiles, (dict(counters["stats"]), lr_c.compiles)
     if options.get("quadratic", True) is False:
         _assert_close(lr_e.state, lr_c.state)
         return
     lr_p, up, U, TH, st = _setup(plant64, "sc", **options)
     lr_p.fit(U * (1 + 1e-15), TH, up, streams=st)
     _assert_within_rounding(lr_e.state, lr_c.state, lr_p.state)
+
+
+@pytest.mark.parametrize("name", ("sc_paper", "sc"))
+def test_fit_compiles_one_graph_per_window(plant64, name, monkeypatch):
+    """fit(compile=True) over 800 steps, several slot windows (chunk and look-ahead): dynamo makes
+    exactly one graph per shape key, each timed as compiling (a graph that shared a key, e.g. one
+    chosen two ways or with an input given twice, would compile inside train_seconds), and the
+    state is the eager one (traced with aot_eager: seconds, not inductor's minutes)."""
+    import vmc_torch.learners.compiled as compiled
+    from torch._dynamo.utils import counters
+
+    trace = lambda fn, device, fallback, log=None: torch.compile(fn, fullgraph=True, dynamic=False, backend="aot_eager")
+    monkeypatch.setattr(compiled, "compile_function", trace)
+    monkeypatch.setattr(linalg, "UNROLL_MIN_BATCH", 10**9)  # the eager forms: the states compare to 1e-5
+    torch._dynamo.reset()
+    lr_e, up, U, TH, st = _setup(plant64, name, n=800)
+    lr_e.fit(U, TH, up, streams=st)
+    lr_c, up, U, TH, st = _setup(plant64, name, n=800)
+    counters.clear()
+    lr_c.fit(U, TH, up, streams=st, compile=True)
+    assert lr_c.compiled and lr_c.compiles >= 2, lr_c.compiles  # windows of 16 and 32 slots
+    assert counters["stats"]["unique_graphs"] == lr_c.compiles, (dict(counters["stats"]), lr_c.compiles)
+    _assert_close(lr_e.state, lr_c.state)
 
 
 def test_step_runner_falls_back_without_a_compiler(monkeypatch, capsys):

@@ -222,8 +222,11 @@ class Learner:
         needs ("next_needs"), which `run_step` hands to `next_window` between the steps.  Default: no."""
         return False
 
+    def before_step(self) -> None:
+        """Host side, just before a step: size it (sc: its slot window, from next_window).  Default: nothing."""
+
     def next_window(self, needs: torch.Tensor) -> None:
-        """Host side, between two steps: size the next step from this step's "next_needs"."""
+        """Host side, after a step: what the next step needs, from this step's "next_needs"."""
 
     def end_lookahead(self) -> None:
         """Forget what the last step looked ahead to (the next step is not the sample it saw)."""
@@ -232,7 +235,8 @@ class Learner:
                  **streams) -> Dict[str, torch.Tensor]:
         """One step as `fit` runs it (step: self.step or its compiled form), with the host-side
         work between steps where the learner looks ahead; u_next [S, 4]: the next sample (the
-        last step: any)."""
+        last step: any other tensor)."""
+        self.before_step()
         if not self.looks_ahead():
             return step(t, u_t, theta_t, plant, **streams)
         out = dict(step(t, u_t, theta_t, plant, u_next=u_next, **streams))
@@ -271,11 +275,14 @@ class Learner:
         stream_steps = {k: v.unbind(1) for k, v in streams.items()}
         outputs: List[Dict[str, torch.Tensor]] = []
         t, next_check = 0, 0
-        self.end_lookahead()  # the first step: the chunk's window (no step has looked ahead yet)
+        self.end_lookahead()  # the first step: the chunk's window (no step has looked ahead for it)
         while t < N:
             if t == next_check:
                 next_check = t + max(1, self.prepare_chunk(t + t_offset, N - t))
-            outputs.append(self.run_step(step, t_steps[t], u_steps[t], theta_steps[t], plant, u_steps[min(t + 1, N - 1)],
+            # (the last step looks ahead to another view of its own sample: one tensor given twice
+            # would be a graph of its own)
+            u_next = u_steps[t + 1] if t + 1 < N else u_train.select(1, t)
+            outputs.append(self.run_step(step, t_steps[t], u_steps[t], theta_steps[t], plant, u_next,
                                          **{k: v[t] for k, v in stream_steps.items()}))
             t += 1
             if progress is not None:
@@ -293,9 +300,10 @@ class Learner:
                         means["err_mm"] = 1000 * (x1 - x_train[:, window].transpose(0, 1)).norm(dim=-1).mean(0)
                     means.update({k: v.mean(0) for k, v in stats.items()})
                     on_log(t + t_offset, means)
-        self.end_lookahead()  # train_step and online learning size their steps by the chunk
+        self.end_lookahead()  # a step after fit is not the one the last step looked ahead to
         self.robot_moves_per_sample = robot_moves / max(N, 1)  # [S] robot moves per training sample
         self.compile_seconds = step.compile_seconds
+        self.compiles = step.compiles  # the shape keys that compiled (one graph each)
         self.compiled = step.compiled
 
     def compact(self) -> None:
@@ -323,6 +331,7 @@ class Learner:
     def train_step(self, t, u_t, theta_t, plant: UnitPlant, **streams) -> Dict[str, torch.Tensor]:
         """One training step on its own: the host-side checks `fit` makes once per chunk, then `step`."""
         self.prepare_chunk(int(t), 1)
+        self.before_step()
         return self.step(torch.as_tensor(t, device=self.device, dtype=self.dtype), u_t, theta_t, plant, **streams)
 
     def draw_streams(self, n: int, generator: torch.Generator) -> Dict[str, torch.Tensor]:

@@ -65,7 +65,8 @@ class SubclusterSOM(Learner):
         super().__init__(*args, **kwargs)
         self.capacity = int(self.options.capacity)  # grows with the banks
         self.slots = self.capacity  # the slot window a training step reads and writes (prepare_chunk)
-        self.step_slots: Optional[int] = None  # the next step's own window (next_window), <= slots
+        self.ahead: Optional[int] = None  # the window the last step found the next one needs (next_window)
+        self.step_slots: Optional[int] = None  # the window this step reads and writes (before_step), <= slots
         self._cond: Optional[torch.Tensor] = None  # cache of cond(A) [S, L, C] for criterion mc
 
     def state_shapes(self):
@@ -76,7 +77,7 @@ class SubclusterSOM(Learner):
     def load_state_dict(self, state) -> None:
         super().load_state_dict(state)
         self.capacity = self.slots = self.state["theta"].shape[2]
-        self.step_slots = None
+        self.end_lookahead()
         self._cond = None
 
     def init_state(self, generators: List[torch.Generator]) -> None:
@@ -121,19 +122,24 @@ class SubclusterSOM(Learner):
         while the largest bank holds ~50: 10 seeds mostly 32 or 48 slots instead of 64."""
         step = self.SLOT_STEP
         floor = -(-UNROLL_MIN_BATCH // (self.n_seeds * step)) * step
-        if self.slots <= floor:  # the chunk's window is smaller: it stays
-            self.step_slots = None
+        if self.slots <= floor:  # the chunk's window is no larger: it stays
+            self.ahead = None
             return
         need = int(needs)  # the one host read between steps
-        self.step_slots = min(self.slots, max(floor, -(-need // step) * step))
+        self.ahead = max(floor, -(-need // step) * step)
+
+    def before_step(self) -> None:
+        # the step reads this one attribute, however its window was chosen: one graph per window
+        self.step_slots = self.slots if self.ahead is None else min(self.ahead, self.slots)
+        self.ahead = None
 
     def end_lookahead(self) -> None:
-        self.step_slots = None
+        self.ahead = self.step_slots = None
 
     @property
     def slot_window(self) -> int:
-        """The slots this step reads and writes: its own window where the last step looked ahead."""
-        return self.step_slots or self.slots
+        """The slots a step reads and writes: before_step's choice (a step called on its own: the chunk's)."""
+        return self.slots if self.step_slots is None else self.step_slots
 
     def shape_key(self):
         return (super().shape_key(), self.slot_window)
@@ -148,7 +154,7 @@ class SubclusterSOM(Learner):
         for key in self.BANK:
             self.state[key] = self.state[key][:, :, :keep].contiguous()
         self.capacity = self.slots = keep
-        self.step_slots = None
+        self.end_lookahead()
         self._cond = None
 
     def grow(self, capacity: int) -> None:
