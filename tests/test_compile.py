@@ -189,15 +189,18 @@ def test_fit_compiles_one_graph_per_window(plant64, name, monkeypatch):
     from torch._dynamo.utils import counters
 
     trace = lambda fn, device, fallback, log=None: torch.compile(fn, fullgraph=True, dynamic=False, backend="aot_eager")
+    import vmc_torch.learners.sc_paper as sc_paper
+
     monkeypatch.setattr(compiled, "compile_function", trace)
     monkeypatch.setattr(linalg, "UNROLL_MIN_BATCH", 10**9)  # the eager forms: the states compare to 1e-5
+    monkeypatch.setattr(sc_paper, "LOOKAHEAD_MIN_SEEDS", 2)  # 2 seeds look ahead
     torch._dynamo.reset()
     lr_e, up, U, TH, st = _setup(plant64, name, n=800)
     lr_e.fit(U, TH, up, streams=st)
     lr_c, up, U, TH, st = _setup(plant64, name, n=800)
     counters.clear()
     lr_c.fit(U, TH, up, streams=st, compile=True)
-    assert lr_c.compiled and lr_c.compiles >= 2, lr_c.compiles  # windows of 16 and 32 slots
+    assert lr_c.compiled and lr_c.looks_ahead() and lr_c.compiles >= 2, lr_c.compiles  # windows of 16 and 32 slots
     assert counters["stats"]["unique_graphs"] == lr_c.compiles, (dict(counters["stats"]), lr_c.compiles)
     _assert_close(lr_e.state, lr_c.state)
 

@@ -345,12 +345,16 @@ def test_subcluster_growth_keeps_data(plant, data_pairs):
 
 
 @pytest.mark.parametrize("name", ["sc_paper", "sc"])
-def test_step_window_from_the_next_winner_changes_nothing(plant, name):
+def test_step_window_from_the_next_winner_changes_nothing(plant, name, monkeypatch):
     """On a CPU each step reads and writes only the slots its winner can use: the step before looked
     ahead to this sample's winner (count + 1, a multiple of SLOT_STEP, inside the chunk's window).
     The state is bit for bit that of steps on the chunk's window, every step's window held its
     winner's count + 1, and the windows were smaller than the chunk's."""
-    S, n = 2, 800
+    import vmc_torch.learners.sc_paper as sc_paper
+
+    assert not build_learner(name, 1, n := 800, plant.n_joints, "cpu", F64).looks_ahead()  # below LOOKAHEAD_MIN_SEEDS
+    monkeypatch.setattr(sc_paper, "LOOKAHEAD_MIN_SEEDS", 2)
+    S = 2
     seeds = list(range(S))
     theta, _, u = make_training_data(plant, seeds, n)
     U, TH = plant.normaliser.u_to_unit(u), plant.normaliser.theta_to_unit(theta)
@@ -358,7 +362,7 @@ def test_step_window_from_the_next_winner_changes_nothing(plant, name):
     for look in (True, False):
         lr = build_learner(name, S, n, plant.n_joints, "cpu", F64, lattice=[3, 3, 3])
         lr.init_state(seed_generators(seeds, "cpu", 0))
-        assert lr.looks_ahead()  # a CPU learner looks ahead
+        assert lr.looks_ahead()  # on a CPU
         if not look:
             lr.looks_ahead = lambda: False
         windows, step = [], lr.step

@@ -18,8 +18,11 @@ from .base import Learner, SOMOptions, UnitPlant, broyden_update, per_seed, unif
 
 A_INIT = ("nearest", "random")
 # where a step sizes the next one by its winner's bank (a host read between steps: free on a
-# CPU, a device sync elsewhere, which keeps the chunk's window)
+# CPU, a device sync elsewhere, which keeps the chunk's window), and from how many seeds a
+# process: each window per bank capacity is a graph to compile (one seed, cold cache: 125 ->
+# 190 s) and it pays by the seeds' slots (a 10-seed shard's run 98 -> 81 s; one seed's step -10 %)
 LOOKAHEAD_DEVICES = ("cpu",)
+LOOKAHEAD_MIN_SEEDS = 8
 
 
 def _mv(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
@@ -112,7 +115,7 @@ class SubclusterSOM(Learner):
         return min(remaining, self.slots - most)
 
     def looks_ahead(self) -> bool:
-        return torch.device(self.device).type in LOOKAHEAD_DEVICES
+        return torch.device(self.device).type in LOOKAHEAD_DEVICES and self.n_seeds >= LOOKAHEAD_MIN_SEEDS
 
     def next_window(self, needs: torch.Tensor) -> None:
         """The next step's window: its winner's count + 1 (room for Case I / II(c)), the largest over
