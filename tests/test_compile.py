@@ -186,11 +186,10 @@ def test_fit_compiles_one_graph_per_window(plant64, name, monkeypatch):
     chosen two ways or with an input given twice, would compile inside train_seconds), and the
     state is the eager one (traced with aot_eager: seconds, not inductor's minutes)."""
     import vmc_torch.learners.compiled as compiled
+    import vmc_torch.learners.sc_paper as sc_paper
     from torch._dynamo.utils import counters
 
     trace = lambda fn, device, fallback, log=None: torch.compile(fn, fullgraph=True, dynamic=False, backend="aot_eager")
-    import vmc_torch.learners.sc_paper as sc_paper
-
     monkeypatch.setattr(compiled, "compile_function", trace)
     monkeypatch.setattr(linalg, "UNROLL_MIN_BATCH", 10**9)  # the eager forms: the states compare to 1e-5
     monkeypatch.setattr(sc_paper, "LOOKAHEAD_MIN_SEEDS", 2)  # 2 seeds look ahead

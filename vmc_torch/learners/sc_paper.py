@@ -181,7 +181,7 @@ class SubclusterSOM(Learner):
         """One sample (u_t [S, 4], theta_t [S, 6], unit) per seed; u_next [S, 4]: the next sample
         (looks_ahead), whose winner's needs the step returns as "next_needs"."""
         lr = self.schedules.values(t)
-        W = self.slot_window  # the slot window of this step (prepare_chunk, next_window): C below reads W
+        W = self.slot_window  # the slot window of this step (before_step): C below reads W
         slot = torch.arange(W, device=self.device)  # [C]
         # step 3: clustering in the input space, Eqs. (6) and (13)
         mu = self.winner(u_t.unsqueeze(1))[:, 0]  # [S]
