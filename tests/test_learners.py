@@ -345,15 +345,16 @@ def test_subcluster_growth_keeps_data(plant, data_pairs):
 
 
 @pytest.mark.parametrize("name", ["sc_paper", "sc"])
-def test_step_window_from_the_next_winner_changes_nothing(plant, name, monkeypatch):
-    """On a CPU each step reads and writes only the slots its winner can use: the step before looked
-    ahead to this sample's winner (count + 1, a multiple of SLOT_STEP, inside the chunk's window).
-    The state is bit for bit that of steps on the chunk's window, every step's window held its
-    winner's count + 1, and the windows were smaller than the chunk's."""
+def test_step_packed_to_the_next_winners_slots_changes_nothing(plant, name, monkeypatch):
+    """On a CPU each step works only on the slots its winners can use, packed one row each: the
+    step before looked ahead to this sample's winners (their counts + 1, summed over the seeds,
+    rounded up to PACK_STEP). The state is bit for bit that of steps on every seed's whole window,
+    every packed step had a row for each slot it needed, and most steps had fewer rows."""
     import vmc_torch.learners.sc_paper as sc_paper
 
     assert not build_learner(name, 1, n := 800, plant.n_joints, "cpu", F64).looks_ahead()  # below LOOKAHEAD_MIN_SEEDS
     monkeypatch.setattr(sc_paper, "LOOKAHEAD_MIN_SEEDS", 2)
+    monkeypatch.setattr(SubclusterSOM, "PACK_STEP", 16)  # 2 seeds' windows are small
     S = 2
     seeds = list(range(S))
     theta, _, u = make_training_data(plant, seeds, n)
@@ -365,25 +366,26 @@ def test_step_window_from_the_next_winner_changes_nothing(plant, name, monkeypat
         assert lr.looks_ahead()  # on a CPU
         if not look:
             lr.looks_ahead = lambda: False
-        windows, step = [], lr.step
+        rows, step = [], lr.step
 
-        def spy(t, u_t, theta_t, plant_, lr=lr, windows=windows, step=step, **kw):
+        def spy(t, u_t, theta_t, plant_, lr=lr, rows=rows, step=step, **kw):
             N = lr.state["count"][lr.seeds, lr.winner(u_t.unsqueeze(1))[:, 0]]  # this step's winners' counts
-            windows.append((lr.slot_window, lr.slots, int(N.max()) + 1))
+            rows.append((lr.step_rows, S * lr.slots, int((N + 1).sum())))
             return step(t, u_t, theta_t, plant_, **kw)
 
         lr.step = spy
         lr.fit(U, TH, UnitPlant(plant, limiter=lr.limiter), streams=draw_streams(lr, seeds, n))
         states.append(lr.state)
-        used.append(windows)
+        used.append(rows)
     assert states[0].keys() == states[1].keys()
     for k in states[0]:
         assert torch.equal(states[0][k], states[1][k]), k
-    assert all(need <= w <= chunk for w, chunk, need in used[0])
-    assert all(w == chunk for w, chunk, _ in used[1])
-    narrower = sum(w < chunk for w, chunk, _ in used[0])
-    assert narrower > n // 4, f"only {narrower} of {n} steps ran on a window narrower than the chunk's"
-    assert max(need for _, _, need in used[0]) > SubclusterSOM.SLOT_STEP  # several window sizes met
+    assert all(p is None or need <= p < whole for p, whole, need in used[0])
+    assert all(p is None for p, _, _ in used[1])
+    packed = sum(p is not None for p, _, _ in used[0])
+    assert packed > n // 2, f"only {packed} of {n} steps were packed"
+    assert len({p for p, _, _ in used[0]}) > 3  # several pack sizes met
+    assert any(p is not None and p > need for p, _, need in used[0])  # pad rows were written back
 
 
 def test_subcluster_grow_pads_only():

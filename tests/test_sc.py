@@ -1063,10 +1063,9 @@ def test_quadratic_training_fine_step_and_recentring_fast_path():
     b.update(R=R @ R.transpose(-1, -2), Q=torch.randn(1, 2, 6, 14, generator=g, dtype=F64))
     delta = torch.zeros(1, 2, 4, dtype=F64)
     delta[0, 1] = 0.03 * torch.randn(4, generator=g, dtype=F64)
-    h_sub = torch.tensor([[1e-12, 1.0]], dtype=F64)  # Eq. (22) moved slot 1 only
     ref = shift_quadratic(lr.E, b["R"], b["Q"], b["M"], delta)
-    fast = dict(b)
-    lr._recentre(fast, delta, h_sub)
+    fast = {k: x[0] for k, x in b.items()}  # a step's rows: [P, ...], here the neuron's 2 slots
+    lr._recentre(fast, delta[0], torch.tensor([1]))  # Eq. (22) moved slot 1 only
     for k, r in zip(("R", "Q", "M"), ref):
-        torch.testing.assert_close(fast[k], r, rtol=0, atol=1e-12)
-    assert torch.equal(fast["A"], fast["M"][..., :4]) and torch.equal(fast["R"][0, 0], b["R"][0, 0])
+        torch.testing.assert_close(fast[k], r[0], rtol=0, atol=1e-12)
+    assert torch.equal(fast["A"], fast["M"][..., :4]) and torch.equal(fast["R"][0], b["R"][0, 0])

@@ -293,12 +293,11 @@ class RedundantSOM(SubclusterSOM):
                                                       device=self.device, dtype=self.dtype)}
 
     # ------------------------------------------------------------------ training hooks
-    def new_subclusters(self, bank, new, mu, beta, N, u_t, theta_t) -> None:
-        super().new_subclusters(bank, new, mu, beta, N, u_t, theta_t)
-        S, C = new.shape
+    def new_subclusters(self, bank, new, mu, beta, N, u_t, theta_t, pack) -> None:
+        super().new_subclusters(bank, new, mu, beta, N, u_t, theta_t, pack)
         m = new.unsqueeze(-1)
-        bank["v"] = torch.where(m, u_t.unsqueeze(1), bank["v"])  # the anchor: where theta_t was seen
-        R0 = self._ridge_eye(S, C, n=self.n_features)
+        bank["v"] = torch.where(m, pack.spread(u_t), bank["v"])  # the anchor: where theta_t was seen
+        R0 = self._ridge_eye(*new.shape, n=self.n_features)
         M0 = bank["A"]
         if self.quadratic:  # linear at creation: M = [A, 0]
             M0 = torch.cat([M0, M0.new_zeros(*M0.shape[:-1], 10)], dim=-1)
@@ -313,7 +312,7 @@ class RedundantSOM(SubclusterSOM):
             bank["Rf"] = torch.where(m.unsqueeze(-1), R0, bank["Rf"])
             bank["Qf"] = torch.where(m.unsqueeze(-1), bank["A"] * self._ridge_diag(), bank["Qf"])
 
-    def after_clustering(self, bank, h_sub, live, plant: UnitPlant):
+    def after_clustering(self, bank, h_sub, live, plant: UnitPlant, pack, beta):
         """Re-observe every centre Eq. (22) moved: one robot move each (-> moves [S])."""
         if not self.anchor:
             return 0.0
@@ -321,29 +320,29 @@ class RedundantSOM(SubclusterSOM):
         v, _ = plant.observe(bank["theta"])
         v = torch.where(moved.unsqueeze(-1), v, bank["v"])
         if self.quadratic:  # the model is around the anchor: re-centre it where the anchor moved
-            self._recentre(bank, v - bank["v"], h_sub)
+            self._recentre(bank, v - bank["v"], pack.row(beta))
         bank["v"] = v
-        return moved.sum(-1).to(self.dtype)
+        return pack.seed_sum(moved.to(self.dtype))
 
-    def _recentre(self, bank, delta, h_sub) -> None:
-        """shift_quadratic on the slots whose anchor moved by delta [S, C, 4] (0 elsewhere). With
-        sigma_sub <= ONE_MOVED_SIGMA only Eq. (22)'s beta (the argmax of h_sub) can move, so only that
-        slot is shifted: the same result, without 14 x 14 products over every slot of the window."""
+    def _recentre(self, bank, delta, rows) -> None:
+        """shift_quadratic on the rows whose anchor moved by delta [P, 4] (0 elsewhere). With
+        sigma_sub <= ONE_MOVED_SIGMA only Eq. (22)'s beta can move (rows [S]: each seed's beta; a
+        zero delta shifts nothing, exactly), so only those rows are shifted: the same result,
+        without 14 x 14 products over every row."""
         if self.sigma_sub > ONE_MOVED_SIGMA:
             bank["R"], bank["Q"], bank["M"] = shift_quadratic(self.E, bank["R"], bank["Q"], bank["M"], delta)
         else:
-            s, j = self.seeds, h_sub.argmax(-1)  # [S]: delta is 0 there too where nothing moved
-            R, Q, M = shift_quadratic(self.E, bank["R"][s, j], bank["Q"][s, j], bank["M"][s, j], delta[s, j])
-            bank["R"], bank["Q"], bank["M"] = (bank["R"].index_put((s, j), R), bank["Q"].index_put((s, j), Q),
-                                               bank["M"].index_put((s, j), M))
+            R, Q, M = shift_quadratic(self.E, bank["R"][rows], bank["Q"][rows], bank["M"][rows], delta[rows])
+            bank["R"], bank["Q"], bank["M"] = (bank["R"].index_put((rows,), R), bank["Q"].index_put((rows,), Q),
+                                               bank["M"].index_put((rows,), M))
         bank["A"] = bank["M"][..., :4]
 
-    def coarse_anchor(self, bank, mu) -> torch.Tensor:
-        return bank["v"] if self.anchor else super().coarse_anchor(bank, mu)
+    def coarse_anchor(self, bank, mu, pack) -> torch.Tensor:
+        return bank["v"] if self.anchor else super().coarse_anchor(bank, mu, pack)
 
-    def coarse_offset(self, bank, mu, u) -> torch.Tensor:
+    def coarse_offset(self, bank, mu, u, pack) -> torch.Tensor:
         if not self.quadratic:
-            return super().coarse_offset(bank, mu, u)
+            return super().coarse_offset(bank, mu, u, pack)
         return _mv(bank["M"], quad_features(self.E, u - bank["v"]))
 
     def fine_step(self, bank, v0, u) -> torch.Tensor:
@@ -355,9 +354,9 @@ class RedundantSOM(SubclusterSOM):
         bilinear = sym_products(self.E, e, at - bank["v"])
         return _mv(bank["M"], torch.cat([e, bilinear / QUAD_SCALE], dim=-1))
 
-    def fine_excitation(self, streams) -> torch.Tensor | float:
+    def fine_excitation(self, streams, pack) -> torch.Tensor | float:
         explore = streams.get("explore")
-        return 0.0 if explore is None else explore.unsqueeze(1)  # the same perturbation for each slot
+        return 0.0 if explore is None else pack.spread(explore)  # the same perturbation for each slot
 
     def learn_jacobians(self, bank, live, u_t, theta0, v0, theta1, v1, lr) -> None:
         if self.jacobian == "eq26":
@@ -380,7 +379,7 @@ class RedundantSOM(SubclusterSOM):
 
     def _track_error(self, bank, live, u_t, v0) -> None:
         """Running mean of the coarse move's image error (track_error > 0); its first value at once."""
-        e = (v0 - u_t.unsqueeze(1)).norm(dim=-1)
+        e = (v0 - u_t).norm(dim=-1)
         upd = torch.where(bank["pairs"] > 0, torch.lerp(bank["err"], e, self.track_error), e)
         bank["err"] = torch.where(live, upd, bank["err"])
 

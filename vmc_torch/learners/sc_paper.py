@@ -17,16 +17,57 @@ from ..linalg import UNROLL_MIN_BATCH
 from .base import Learner, SOMOptions, UnitPlant, broyden_update, per_seed, uniform
 
 A_INIT = ("nearest", "random")
-# where a step sizes the next one by its winner's bank (a host read between steps: free on a
+# where a step sizes the next one by its winners' banks (a host read between steps: free on a
 # CPU, a device sync elsewhere, which keeps the chunk's window), and from how many seeds a
-# process: each window per bank capacity is a graph to compile (one seed, cold cache: 125 ->
-# 190 s) and it pays by the seeds' slots (a 10-seed shard's run 98 -> 81 s; one seed's step -10 %)
+# process: each size at each bank capacity is a graph to compile (one seed looking ahead, cold
+# cache: 125 -> 190 s) and it pays by the seeds' slots (10 seeds late in training: ~256 rows,
+# each winner's count + 1, instead of 10 x 48 for the fullest bank's window; a step -17 %)
 LOOKAHEAD_DEVICES = ("cpu",)
 LOOKAHEAD_MIN_SEEDS = 8
 
 
 def _mv(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     return (M @ v.unsqueeze(-1)).squeeze(-1)
+
+
+@dataclass
+class SlotPack:
+    """The winners' slots a training step works on, one row each (steps 4-7 are per slot).
+
+    seed [P], slot [P]: the row's seed and slot of its winner's bank; offset [S]: the row of each
+    seed's slot 0 (a seed's rows are consecutive).  Each seed has `width` rows: its whole window,
+    or (packed) only its winner's count + 1 slots (the live ones and the one Case I / II(c) may
+    fill).  Rows past the last seed's pad the batch to a fixed P: they hold a slot no step touches
+    (the seed with the fewest sub-clusters, its count + 1), so they read and write it unchanged."""
+
+    seed: torch.Tensor
+    slot: torch.Tensor
+    offset: torch.Tensor
+
+    @classmethod
+    def build(cls, width: torch.Tensor, count: torch.Tensor, rows: int) -> "SlotPack":
+        """width [S] rows per seed (sum <= rows), count [S] the winners' counts -> the pack of `rows` rows."""
+        end = width.cumsum(0)
+        offset = end - width
+        r = torch.arange(rows, device=width.device)
+        seed = (r.unsqueeze(-1) >= end).sum(-1)  # [P]: the seed whose rows hold r; S past the last
+        pad = seed >= width.shape[0]
+        # the seed with the fewest: its slot count + 1 is empty (< width wherever a pad is needed)
+        seed = torch.where(pad, count.argmin(), seed)
+        slot = torch.where(pad, count.min() + 1, r - offset[seed])
+        return cls(seed, slot, offset)
+
+    def spread(self, x: torch.Tensor) -> torch.Tensor:
+        """Per seed [S, ...] -> per row [P, ...]."""
+        return x[self.seed]
+
+    def row(self, j: torch.Tensor) -> torch.Tensor:
+        """Slot j [S] of each seed -> its row [S]."""
+        return self.offset + j
+
+    def seed_sum(self, x: torch.Tensor) -> torch.Tensor:
+        """Per row [P] -> summed per seed [S] (a pad row must carry 0)."""
+        return torch.zeros(self.offset.shape[0], device=x.device, dtype=x.dtype).index_add(0, self.seed, x)
 
 
 @dataclass
@@ -67,9 +108,9 @@ class SubclusterSOM(Learner):
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
         self.capacity = int(self.options.capacity)  # grows with the banks
-        self.slots = self.capacity  # the slot window a training step reads and writes (prepare_chunk)
-        self.ahead: Optional[int] = None  # the window the last step found the next one needs (next_window)
-        self.step_slots: Optional[int] = None  # the window this step reads and writes (before_step), <= slots
+        self.slots = self.capacity  # the slot window of a training step's winners (prepare_chunk)
+        self.ahead: Optional[int] = None  # the rows the last step found the next one needs (next_window)
+        self.step_rows: Optional[int] = None  # the rows this step packs its winners' slots in (before_step)
         self._cond: Optional[torch.Tensor] = None  # cache of cond(A) [S, L, C] for criterion mc
 
     def state_shapes(self):
@@ -98,6 +139,7 @@ class SubclusterSOM(Learner):
 
     # ------------------------------------------------------------------ capacity
     SLOT_STEP = 16  # the slot window is a multiple of this (fewer distinct shapes: fewer recompiles)
+    PACK_STEP = 64  # a packed step's rows are a multiple of this (ditto)
 
     def prepare_chunk(self, t: int, remaining: int) -> int:
         """A step adds at most one sub-cluster per seed, so `C - max(count)` steps are safe; grow
@@ -105,8 +147,8 @@ class SubclusterSOM(Learner):
         write only the first `slots` slots of the winner's bank: max(count) + MIN_HEADROOM rounded
         up to SLOT_STEP (at most C); every slot past it is empty for every neuron until the chunk
         ends, and a step leaves an empty slot as it is, so the result is the full-capacity step's.
-        One host sync per check. Where the learner looks ahead, each step then narrows its own
-        window inside this one (next_window)."""
+        One host sync per check. Where the learner looks ahead, each step then packs only its
+        winners' slots that can be live (next_window)."""
         most = int(self.state["count"].max())
         if self.capacity - most < self.MIN_HEADROOM:
             self.grow(max(self.capacity * 3 // 2, most + 2 * self.MIN_HEADROOM))
@@ -118,34 +160,33 @@ class SubclusterSOM(Learner):
         return torch.device(self.device).type in LOOKAHEAD_DEVICES and self.n_seeds >= LOOKAHEAD_MIN_SEEDS
 
     def next_window(self, needs: torch.Tensor) -> None:
-        """The next step's window: its winner's count + 1 (room for Case I / II(c)), the largest over
-        the seeds, rounded up to SLOT_STEP, inside the chunk's; never below the window from which
-        the compiled step takes the written-out forms (linalg.UNROLL_MIN_BATCH): a window changes no
-        result, a form changes the rounding. Late in training the winners hold ~23 sub-clusters
-        while the largest bank holds ~50: 10 seeds mostly 32 or 48 slots instead of 64."""
-        step = self.SLOT_STEP
-        floor = -(-UNROLL_MIN_BATCH // (self.n_seeds * step)) * step
-        if self.slots <= floor:  # the chunk's window is no larger: it stays
-            self.ahead = None
-            return
+        """The next step's rows: its winners' counts + 1 (room for Case I / II(c)) summed over the
+        seeds, rounded up to PACK_STEP, at most every seed's window; never below the batch from
+        which the compiled step takes the written-out forms (linalg.UNROLL_MIN_BATCH): a pack
+        changes no result, a form changes the rounding. Late in training the winners hold ~23
+        sub-clusters while the largest bank holds ~50: 10 seeds ~256 rows instead of 10 x 48."""
+        whole = self.n_seeds * self.slots
         need = int(needs)  # the one host read between steps
-        self.ahead = max(floor, -(-need // step) * step)
+        rows = max(-(-need // self.PACK_STEP) * self.PACK_STEP, -(-UNROLL_MIN_BATCH // self.PACK_STEP) * self.PACK_STEP)
+        self.ahead = rows if rows < whole else None
 
     def before_step(self) -> None:
-        # the step reads this one attribute, however its window was chosen: one graph per window
-        self.step_slots = self.slots if self.ahead is None else min(self.ahead, self.slots)
+        # the step reads this one attribute, however its rows were chosen: one graph per pack
+        self.step_rows = self.ahead
         self.ahead = None
 
     def end_lookahead(self) -> None:
-        self.ahead = self.step_slots = None
-
-    @property
-    def slot_window(self) -> int:
-        """The slots a step reads and writes: before_step's choice (a step called on its own: the chunk's)."""
-        return self.slots if self.step_slots is None else self.step_slots
+        self.ahead = self.step_rows = None
 
     def shape_key(self):
-        return (super().shape_key(), self.slot_window)
+        return (super().shape_key(), self.slots if self.step_rows is None else None, self.step_rows)
+
+    def slot_pack(self, count: torch.Tensor) -> SlotPack:
+        """The rows of this step (count [S]: its winners' counts): packed where before_step chose a
+        size, else every seed's whole window (S x slots rows, no pad)."""
+        if self.step_rows is None:
+            return SlotPack.build(torch.full_like(count, self.slots), count, self.n_seeds * self.slots)
+        return SlotPack.build(count + 1, count, self.step_rows)
 
     def compact(self) -> None:
         """Drop the bank slots no neuron uses (capacity -> the largest sub-cluster count): solving
@@ -179,84 +220,88 @@ class SubclusterSOM(Learner):
     def step(self, t, u_t, theta_t, plant: UnitPlant, u_next: Optional[torch.Tensor] = None,
              **streams) -> Dict[str, torch.Tensor]:
         """One sample (u_t [S, 4], theta_t [S, 6], unit) per seed; u_next [S, 4]: the next sample
-        (looks_ahead), whose winner's needs the step returns as "next_needs"."""
+        (looks_ahead), whose winners' needs the step returns as "next_needs"."""
         lr = self.schedules.values(t)
-        W = self.slot_window  # the slot window of this step (before_step): C below reads W
-        slot = torch.arange(W, device=self.device)  # [C]
+        # Eq. (21)'s window: the chunk's (every slot past it is empty, prepare_chunk); packed, the
+        # whole bank (a few distances more, and one graph per pack size, not per pack and window)
+        W = self.slots if self.step_rows is None else self.capacity
         # step 3: clustering in the input space, Eqs. (6) and (13)
         mu = self.winner(u_t.unsqueeze(1))[:, 0]  # [S]
         self.update_weights(u_t, self.lattice.neighbourhood(mu, lr["sigma"]), lr["eta_w"])
-        # step 4: clustering in the output space
-        bank = {k: self.state[k][self.seeds, mu, :W] for k in self.BANK}  # theta [S, C, 6], A [S, C, 6, 4], ...
+        # step 4: clustering in the output space; Eq. (21) over the winner's window [S, W]
         N = self.gather_neuron("count", mu)  # [S]
-        live = slot < N.unsqueeze(-1)  # [S, C]
-        th = bank["theta"]
-        d = (th - theta_t.unsqueeze(1)).norm(dim=-1).masked_fill(~live, float("inf"))
+        th_w = self.state["theta"][self.seeds, mu, :W]  # [S, W, 6]
+        live_w = torch.arange(W, device=self.device) < N.unsqueeze(-1)
+        d = (th_w - theta_t.unsqueeze(1)).norm(dim=-1).masked_fill(~live_w, float("inf"))
         d_min, beta = d.min(dim=-1)  # Eq. (21)
         create = d_min >= self.K  # Case I (N = 0: d_min = inf) and Case II(c); d_min = K creates
+        # the rest is per slot, on the rows of the winners' slots (before_step: packed or whole windows)
+        pack = self.slot_pack(N)
+        at = (pack.seed, pack.spread(mu), pack.slot)
+        bank = {k: self.state[k][at] for k in self.BANK}  # theta [P, 6], A [P, 6, 4], ...
+        n, slot = pack.spread(N), pack.slot
+        live = slot < n
         # Case II(b), Eq. (22): h_beta_j = exp(-(beta - j)^2 / (2 sigma_t^2)) over live slots
-        h_sub = torch.exp(-(beta.unsqueeze(-1) - slot).to(self.dtype).square() / (2 * self.sigma_sub ** 2))
-        h_sub = h_sub * (live & ~create.unsqueeze(-1))
-        bank["theta"] = torch.lerp(th, theta_t.unsqueeze(1).expand_as(th), lr["eta_t"] * h_sub.unsqueeze(-1))
+        h_sub = torch.exp(-(pack.spread(beta) - slot).to(self.dtype).square() / (2 * self.sigma_sub ** 2))
+        h_sub = h_sub * (live & ~pack.spread(create))
+        th = bank["theta"]
+        bank["theta"] = torch.lerp(th, pack.spread(theta_t), lr["eta_t"] * h_sub.unsqueeze(-1))
         # Case I / II(c): theta_t becomes centre N_mu + 1
-        new = (slot == N.unsqueeze(-1)) & create.unsqueeze(-1)  # [S, C]
-        self.new_subclusters(bank, new, mu, beta, N, u_t, theta_t)
+        new = (slot == n) & pack.spread(create)  # [P]
+        self.new_subclusters(bank, new, mu, beta, N, u_t, theta_t, pack)
         N = N + create.long()
-        live = slot < N.unsqueeze(-1)
-        extra_moves = self.after_clustering(bank, h_sub, live, plant)
+        live = slot < pack.spread(N)
+        extra_moves = self.after_clustering(bank, h_sub, live, plant, pack, beta)
+        u = pack.spread(u_t)  # [P, 4]: each row's target
         # step 5: coarse movements of every sub-cluster, Eq. (23)
-        theta0, _ = plant.command(bank["theta"] + self.coarse_offset(bank, mu, u_t.unsqueeze(1)))
+        theta0, _ = plant.command(bank["theta"] + self.coarse_offset(bank, mu, u, pack))
         v0, _ = plant.observe(theta0)
         # step 6: fine movements, Eq. (24)
-        theta1, _ = plant.command(theta0 + self.fine_step(bank, v0, u_t.unsqueeze(1)) + self.fine_excitation(streams))
+        theta1, _ = plant.command(theta0 + self.fine_step(bank, v0, u) + self.fine_excitation(streams, pack))
         v1, x1 = plant.observe(theta1)
         # step 7: the Jacobians
-        self.learn_jacobians(bank, live, u_t, theta0, v0, theta1, v1, lr)
-        # write the winner's bank back (one neuron per seed)
-        # (advanced indices, no slice: a compiled step then writes these slots in place instead
-        # of copying the whole bank through a slice_scatter)
-        at = (self.seeds.unsqueeze(-1), mu.unsqueeze(-1), slot)
+        self.learn_jacobians(bank, live, u, theta0, v0, theta1, v1, lr)
+        # write the rows back (a pad row writes its empty slot as it read it)
         for k in self.BANK:
             self.state[k].index_put_(at, bank[k])
         self.state["count"][self.seeds, mu] = N
         self._cond = None
         # the sub-cluster this sample fell into: beta, or the new one
-        j = torch.where(create, N - 1, beta)
+        j = pack.row(torch.where(create, N - 1, beta))
         # robot moves this sample cost: a coarse and a fine move for every sub-cluster (+ extra)
         moves = 2 * N.to(self.dtype) + extra_moves
-        out = {"v1": v1[self.seeds, j], "x1": x1[self.seeds, j], "robot_moves": moves}
+        out = {"v1": v1[j], "x1": x1[j], "robot_moves": moves}
         if u_next is not None:  # Eq. (6) for the next sample, on the weights and counts this step left
-            out["next_needs"] = self.gather_neuron("count", self.winner(u_next.unsqueeze(1))[:, 0]).amax() + 1
+            out["next_needs"] = (self.gather_neuron("count", self.winner(u_next.unsqueeze(1))[:, 0]) + 1).sum()
         return out
 
-    def new_subclusters(self, bank, new, mu, beta, N, u_t, theta_t) -> None:
-        """Fill the slots `new` [S, C] (Case I / II(c)): theta = theta_t, A as `a_init` says."""
-        S, C = new.shape
+    def new_subclusters(self, bank, new, mu, beta, N, u_t, theta_t, pack: SlotPack) -> None:
+        """Fill the rows `new` [P] (Case I / II(c)): theta = theta_t, A as `a_init` says."""
         A0 = self.gather_neuron("A0", mu)  # [S, 6, 4]
         if self.a_init == "nearest":
-            A0 = torch.where((N > 0).view(-1, 1, 1), bank["A"][self.seeds, beta], A0)
-        bank["theta"] = torch.where(new.unsqueeze(-1), theta_t.unsqueeze(1), bank["theta"])
-        bank["A"] = torch.where(new.view(S, C, 1, 1), A0.unsqueeze(1), bank["A"])
+            A0 = torch.where((N > 0).view(-1, 1, 1), self.state["A"][self.seeds, mu, beta], A0)
+        bank["theta"] = torch.where(new.unsqueeze(-1), pack.spread(theta_t), bank["theta"])
+        bank["A"] = torch.where(new.view(-1, 1, 1), pack.spread(A0), bank["A"])
 
-    def after_clustering(self, bank, h_sub, live, plant: UnitPlant):
-        """Hook after step 4 (sc re-observes the centres Eq. (22) moved) -> robot moves it made
-        [S]; §4.2: none."""
+    def after_clustering(self, bank, h_sub, live, plant: UnitPlant, pack: SlotPack, beta: torch.Tensor):
+        """Hook after step 4 (sc re-observes the centres Eq. (22) moved; beta [S] Eq. (21)'s slot)
+        -> robot moves it made [S]; §4.2: none."""
         return 0.0
 
-    def coarse_anchor(self, bank, mu) -> torch.Tensor:
-        """Where Eq. (23) linearises: the winner's weight w_mu [S, 1, 4] (after Eq. (13))."""
-        return self.gather_neuron("w", mu).unsqueeze(1)
+    def coarse_anchor(self, bank, mu, pack: SlotPack) -> torch.Tensor:
+        """Where Eq. (23) linearises: the winner's weight w_mu (after Eq. (13)), per row [P, 4]."""
+        return pack.spread(self.gather_neuron("w", mu))
 
-    def coarse_offset(self, bank, mu, u) -> torch.Tensor:
-        """The training coarse move of Eq. (23) from each centre: A (u - anchor), u [S, 1, 4] -> [S, C, 6]."""
-        return _mv(bank["A"], u - self.coarse_anchor(bank, mu))
+    def coarse_offset(self, bank, mu, u, pack: SlotPack) -> torch.Tensor:
+        """The training coarse move of Eq. (23) from each centre: A (u - anchor), u [P, 4] -> [P, 6]."""
+        return _mv(bank["A"], u - self.coarse_anchor(bank, mu, pack))
 
     def fine_step(self, bank, v0, u) -> torch.Tensor:
-        """The training fine move Eq. (24) from the landings v0 [S, C, 4] to u [S, 1, 4]: A (u - v0) [S, C, 6]."""
+        """The training fine move Eq. (24) from the landings v0 [..., 4] to u [..., 4]: A (u - v0) [..., 6]."""
         return _mv(bank["A"], u - v0)
 
-    def fine_excitation(self, streams) -> torch.Tensor | float:
-        """Added to the training fine move of Eq. (24); §4.2: nothing."""
+    def fine_excitation(self, streams, pack: SlotPack) -> torch.Tensor | float:
+        """Added to the training fine move of Eq. (24), per row; §4.2: nothing."""
         return 0.0
 
     def learn_jacobians(self, bank, live, u_t, theta0, v0, theta1, v1, lr) -> None:
