@@ -9,7 +9,7 @@ for the same code); this moves by a few per cent.
 The learner (the first --seeds networks of the checkpoint, all by default) goes on training from
 step --t (default 80 % of n_train) on its own seeds' data and random streams, one torch thread,
 the step compiled as `fit` compiles it (vmc_torch.learners.compiled). After one call that
-compiles (--warmup steps: every window shape a step takes late in training), --blocks blocks of
+compiles (--warmup steps: every shape a step takes late in training), --blocks blocks of
 --steps / --blocks steps are timed; it prints the ms per step of each
 block (process CPU time) and their minimum. --profile adds torch.profiler's table over 300 more
 steps (the graph's kernels show with inductor's `cpp.enable_kernel_profile` and no cpp_wrapper).
