@@ -43,6 +43,34 @@ class SlotPack:
     seed: torch.Tensor
     slot: torch.Tensor
     offset: torch.Tensor
+    window: Optional[int] = None  # every seed's whole window of this many slots (rows = S x window)
+
+    @classmethod
+    def whole(cls, n_seeds: int, window: int, device) -> "SlotPack":
+        """Every seed's first `window` slots, seed-major (no pad)."""
+        r = torch.arange(n_seeds * window, device=device)
+        return cls(r // window, r % window, torch.arange(n_seeds, device=device) * window, window)
+
+    def index(self, mu: torch.Tensor):
+        """Where the rows are in a bank [S, L, C, ...] for the winners mu [S]: a row per (seed,
+        mu, slot); whole windows: the window's slice of each winner's bank (its rows' order)."""
+        if self.window is not None:
+            seeds = torch.arange(self.offset.shape[0], device=mu.device)
+            return (seeds.unsqueeze(-1), mu.unsqueeze(-1), torch.arange(self.window, device=mu.device))
+        return (self.seed, self.spread(mu), self.slot)
+
+    def take(self, bank: torch.Tensor, mu: torch.Tensor) -> torch.Tensor:
+        """The rows of bank [S, L, C, ...] -> [P, ...] (whole windows: a slice per winner)."""
+        if self.window is not None:
+            S = self.offset.shape[0]
+            return bank[torch.arange(S, device=mu.device), mu, :self.window].flatten(0, 1)
+        return bank[self.index(mu)]
+
+    def put(self, bank: torch.Tensor, mu: torch.Tensor, rows: torch.Tensor) -> None:
+        """Write rows [P, ...] back into bank [S, L, C, ...] in place (a pad row writes what it read)."""
+        if self.window is not None:
+            rows = rows.unflatten(0, (self.offset.shape[0], self.window))
+        bank.index_put_(self.index(mu), rows)
 
     @classmethod
     def build(cls, width: torch.Tensor, count: torch.Tensor, rows: int) -> "SlotPack":
@@ -58,7 +86,9 @@ class SlotPack:
         return cls(seed, slot, offset)
 
     def spread(self, x: torch.Tensor) -> torch.Tensor:
-        """Per seed [S, ...] -> per row [P, ...]."""
+        """Per seed [S, ...] -> per row [P, ...] (whole windows: a broadcast, no gather)."""
+        if self.window is not None:
+            return x.unsqueeze(1).expand(x.shape[0], self.window, *x.shape[1:]).flatten(0, 1)
         return x[self.seed]
 
     def row(self, j: torch.Tensor) -> torch.Tensor:
@@ -67,6 +97,8 @@ class SlotPack:
 
     def seed_sum(self, x: torch.Tensor) -> torch.Tensor:
         """Per row [P] -> summed per seed [S] (a pad row must carry 0)."""
+        if self.window is not None:
+            return x.unflatten(0, (-1, self.window)).sum(1)
         return torch.zeros(self.offset.shape[0], device=x.device, dtype=x.dtype).index_add(0, self.seed, x)
 
 
@@ -185,7 +217,7 @@ class SubclusterSOM(Learner):
         """The rows of this step (count [S]: its winners' counts): packed where before_step chose a
         size, else every seed's whole window (S x slots rows, no pad)."""
         if self.step_rows is None:
-            return SlotPack.build(torch.full_like(count, self.slots), count, self.n_seeds * self.slots)
+            return SlotPack.whole(self.n_seeds, self.slots, self.device)
         return SlotPack.build(count + 1, count, self.step_rows)
 
     def compact(self) -> None:
@@ -237,8 +269,7 @@ class SubclusterSOM(Learner):
         create = d_min >= self.K  # Case I (N = 0: d_min = inf) and Case II(c); d_min = K creates
         # the rest is per slot, on the rows of the winners' slots (before_step: packed or whole windows)
         pack = self.slot_pack(N)
-        at = (pack.seed, pack.spread(mu), pack.slot)
-        bank = {k: self.state[k][at] for k in self.BANK}  # theta [P, 6], A [P, 6, 4], ...
+        bank = {k: pack.take(self.state[k], mu) for k in self.BANK}  # theta [P, 6], A [P, 6, 4], ...
         n, slot = pack.spread(N), pack.slot
         live = slot < n
         # Case II(b), Eq. (22): h_beta_j = exp(-(beta - j)^2 / (2 sigma_t^2)) over live slots
@@ -262,8 +293,10 @@ class SubclusterSOM(Learner):
         # step 7: the Jacobians
         self.learn_jacobians(bank, live, u, theta0, v0, theta1, v1, lr)
         # write the rows back (a pad row writes its empty slot as it read it)
+        # (advanced indices, no slice: a compiled step then writes these slots in place instead
+        # of copying the whole bank through a slice_scatter)
         for k in self.BANK:
-            self.state[k].index_put_(at, bank[k])
+            pack.put(self.state[k], mu, bank[k])
         self.state["count"][self.seeds, mu] = N
         self._cond = None
         # the sub-cluster this sample fell into: beta, or the new one
