@@ -26,6 +26,11 @@ LOOKAHEAD_DEVICES = ("cpu",)
 LOOKAHEAD_MIN_SEEDS = 8
 
 
+def _round_up(n: int, step: int) -> int:
+    """The least multiple of step that is >= n."""
+    return -(-n // step) * step
+
+
 def _mv(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     return (M @ v.unsqueeze(-1)).squeeze(-1)
 
@@ -184,8 +189,7 @@ class SubclusterSOM(Learner):
         most = int(self.state["count"].max())
         if self.capacity - most < self.MIN_HEADROOM:
             self.grow(max(self.capacity * 3 // 2, most + 2 * self.MIN_HEADROOM))
-        step = self.SLOT_STEP
-        self.slots = min(self.capacity, -(-(most + self.MIN_HEADROOM) // step) * step)
+        self.slots = min(self.capacity, _round_up(most + self.MIN_HEADROOM, self.SLOT_STEP))
         return min(remaining, self.slots - most)
 
     def looks_ahead(self) -> bool:
@@ -199,7 +203,7 @@ class SubclusterSOM(Learner):
         sub-clusters while the largest bank holds ~50: 10 seeds ~256 rows instead of 10 x 48."""
         whole = self.n_seeds * self.slots
         need = int(needs)  # the one host read between steps
-        rows = max(-(-need // self.PACK_STEP) * self.PACK_STEP, -(-UNROLL_MIN_BATCH // self.PACK_STEP) * self.PACK_STEP)
+        rows = _round_up(max(need, UNROLL_MIN_BATCH), self.PACK_STEP)
         self.ahead = rows if rows < whole else None
 
     def before_step(self) -> None:
