@@ -32,7 +32,7 @@ INDUCTOR_OPTIONS = {"realize_opcount_threshold": 4}
 # on a CPU the graph's wrapper in C++, not Python: ~7 % off sc's step (10 seeds, measured; the
 # step calls ~40 kernels), ~3 s more to compile a graph (GPUs: left to inductor's defaults);
 # memory_planning: the step's ~120 intermediate buffers carved from one allocation instead of a
-# malloc each, ~5 % off sc's step (1 and 10 seeds), the same numbers bit for bit
+# malloc each, ~4 % off sc's step (1 and 10 seeds, side by side), the same numbers bit for bit
 CPU_OPTIONS = {"cpp_wrapper": True, "memory_planning": True}
 RECOMPILE_LIMIT = 64  # shapes one step may be compiled for in a process (dynamo's default is 8)
 # compile=auto compiles runs of at least this many steps: compiling sc's shapes for one seed takes
