@@ -8,11 +8,13 @@ for the same code); this moves by a few per cent.
 
 The learner (the first --seeds networks of the checkpoint, all by default) goes on training from
 step --t (default 80 % of n_train) on its own seeds' data and random streams, one torch thread,
-the step compiled as `fit` compiles it (vmc_torch.learners.compiled). After one call that
-compiles (--warmup steps: every shape a step takes late in training), --blocks blocks of
---steps / --blocks steps are timed; it prints the ms per step of each
-block (process CPU time) and their minimum. --profile adds torch.profiler's table over 300 more
-steps (the graph's kernels show with inductor's `cpp.enable_kernel_profile` and no cpp_wrapper).
+the step compiled and run as `fit` runs it (vmc_torch.learners.compiled.StepRunner). After one
+call that compiles (--warmup steps: every shape a step takes late in training), --blocks blocks of
+--steps / --blocks steps are timed; it prints the ms per step of each block (process CPU time) and
+their minimum. --guards all: every call checks all of dynamo's guards (fit skips those that do not
+tell the cached graphs apart); both: blocks of each, alternately, in one process. --profile adds
+torch.profiler's table over 300 more steps (the graph's kernels show with inductor's
+`cpp.enable_kernel_profile` and no cpp_wrapper).
 """
 from __future__ import annotations
 
@@ -23,7 +25,7 @@ import torch
 
 from vmc_torch import pipeline
 from vmc_torch.learners import UnitPlant
-from vmc_torch.learners.compiled import compile_function
+from vmc_torch.learners.compiled import StepRunner
 
 
 def main(argv=None) -> None:
@@ -34,6 +36,8 @@ def main(argv=None) -> None:
     ap.add_argument("--blocks", type=int, default=3)
     ap.add_argument("--warmup", type=int, default=300, help="steps run (and compiled) before the timed blocks")
     ap.add_argument("--t", type=int, default=-1, help="the step training resumes from (-1: 80 %% of n_train)")
+    ap.add_argument("--guards", choices=("skip", "all", "both"), default="skip",
+                    help="skip: as fit runs the step; all: every guard every call; both: alternate blocks")
     ap.add_argument("--profile", action="store_true")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -46,50 +50,50 @@ def main(argv=None) -> None:
     seeds = loaded.meta["seeds"][:n]
     n_train = learner.n_train
     t0 = int(0.8 * n_train) if args.t < 0 else args.t
-    if not 0 <= t0 < n_train - args.warmup - args.steps - 301:
+    if not 0 <= t0 < n_train - args.warmup - 2 * args.steps - 301:
         raise SystemExit(f"--t {t0} with --steps {args.steps} does not fit in n_train {n_train}")
     theta, _, u = pipeline.make_training_data(plant, seeds, n_train)
     norm = plant.normaliser
     U, TH = norm.u_to_unit(u), norm.theta_to_unit(theta)
     streams = pipeline.draw_streams(learner, seeds, n_train)
     uplant = UnitPlant(plant, limiter=learner.limiter)
-    step = compile_function(learner.step, plant.device, "the eager step is timed")
-    step = step or learner.step
+    runners = {g: StepRunner(learner.step, learner.shape_key, True, plant.device, skip_guards=g == "skip")
+               for g in (("skip", "all") if args.guards == "both" else (args.guards,))}
     ts = torch.arange(n_train, dtype=learner.dtype)
-    check = {"next": t0, "keys": set(), "new": 0}
+    check = {"next": t0}
 
-    def keyed(*a, **k):  # the shape the step runs with (run_step has sized it)
-        key = learner.shape_key()
-        check["new"] += key not in check["keys"]
-        check["keys"].add(key)
-        return step(*a, **k)
-
-    def run(a: int, b: int) -> None:
-        for t in range(a, b):  # fit's loop: the host-side checks between chunks, run_step's look-ahead
-            if t >= check["next"]:
-                check["next"] = t + max(1, learner.prepare_chunk(t, n_train - t))
-            learner.run_step(keyed, ts[t], U[:, t], TH[:, t], uplant, U[:, t + 1], **{k: v[:, t] for k, v in streams.items()})
+    def run(a: int, b: int, runner: StepRunner) -> None:
+        with runner.loop():
+            for t in range(a, b):  # fit's loop: the host-side checks between chunks, run_step's look-ahead
+                if t >= check["next"]:
+                    check["next"] = t + max(1, learner.prepare_chunk(t, n_train - t))
+                learner.run_step(runner, ts[t], U[:, t], TH[:, t], uplant, U[:, t + 1],
+                                 **{k: v[:, t] for k, v in streams.items()})
 
     c0 = time.perf_counter()
-    run(t0, t0 + args.warmup)
+    for runner in runners.values():  # each runner's first call under a key checks every guard
+        run(t0, t0 + args.warmup, runner)
+    first = {g: r.compiles for g, r in runners.items()}
     print(f"{learner.name}, {n} seed(s), chunk window {getattr(learner, 'slots', '-')}: {args.warmup} first steps "
-          f"(compiling {len(check['keys'])} shape(s)) {time.perf_counter() - c0:.1f} s")
+          f"(shapes: {max(first.values())}) {time.perf_counter() - c0:.1f} s")
     per = args.steps // args.blocks
-    ms = []
-    check["new"] = 0
+    ms = {g: [] for g in runners}
     for k in range(args.blocks):
-        a = t0 + args.warmup + k * per
-        c0 = time.process_time()
-        run(a, a + per)
-        ms.append((time.process_time() - c0) / per * 1e3)
-    print(f"ms per step (process CPU time, {per} steps a block): {', '.join(f'{x:.3f}' for x in ms)}; "
-          f"min {min(ms):.3f}" + (f" ({check['new']} new shape(s) in the blocks: they recompiled)" if check["new"] else ""))
+        for j, (g, runner) in enumerate(runners.items()):
+            a = t0 + args.warmup + (k * len(runners) + j) * per
+            c0 = time.process_time()
+            run(a, a + per, runner)
+            ms[g].append((time.process_time() - c0) / per * 1e3)
+    for g, runner in runners.items():
+        new = runner.compiles - first[g]
+        print(f"guards {g}: ms per step (process CPU time, {per} steps a block): {', '.join(f'{x:.3f}' for x in ms[g])}; "
+              f"min {min(ms[g]):.3f}" + (f" ({new} new shape(s) in the blocks: they recompiled)" if new else ""))
     if args.profile:
         from torch.profiler import ProfilerActivity, profile
 
-        a = t0 + args.warmup + args.blocks * per
+        a = t0 + args.warmup + args.blocks * len(runners) * per
         with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
-            run(a, a + 300)
+            run(a, a + 300, next(iter(runners.values())))
         print(prof.key_averages(group_by_input_shape=True).table(sort_by="self_cpu_time_total", row_limit=30))
 
 

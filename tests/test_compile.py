@@ -204,6 +204,43 @@ def test_fit_compiles_one_graph_per_window(plant64, name, monkeypatch):
     _assert_close(lr_e.state, lr_c.state)
 
 
+def test_step_runner_checks_every_guard_under_a_new_key(monkeypatch):
+    """Inside loop() a call under a key already run checks only the guards that tell the graphs
+    apart; a call under a new key checks them all. A step whose graph bakes in a Python value
+    that the key follows: dynamo's differentiating guards (the tensors' shapes) alone would run
+    the first graph for the second value (x 2 again instead of x 3)."""
+    import vmc_torch.learners.compiled as compiled
+
+    trace = lambda fn, device, fallback, log=None: torch.compile(fn, fullgraph=True, dynamic=False, backend="eager")
+    monkeypatch.setattr(compiled, "compile_function", trace)
+    torch._dynamo.reset()
+    cfg = {"scale": 2.0}
+
+    def step(x):
+        return x * cfg["scale"]
+
+    x = torch.ones(3)
+    for skip in (True, False):
+        torch._dynamo.reset()
+        cfg["scale"] = 2.0
+        runner = StepRunner(step, lambda: cfg["scale"], compile=True, device="cpu", skip_guards=skip)
+        with runner.loop():
+            assert runner(x).tolist() == [2.0] * 3 and runner(x).tolist() == [2.0] * 3
+            cfg["scale"] = 3.0
+            assert runner(x).tolist() == [3.0] * 3 and runner(x).tolist() == [3.0] * 3
+            cfg["scale"] = 2.0  # both graphs cached: each key runs its own
+            assert runner(x).tolist() == [2.0] * 3
+        assert runner.compiles == 2
+    # what loop() skips, shown: the stance alone, the second value not guarded, runs the first graph
+    torch._dynamo.reset()
+    fn = torch.compile(step, fullgraph=True, dynamic=False, backend="eager")
+    cfg["scale"] = 2.0
+    fn(x)
+    cfg["scale"] = 3.0
+    with torch.compiler.set_stance("default", skip_guard_eval_unsafe=True):
+        assert fn(x).tolist() == [2.0] * 3
+
+
 def test_step_runner_falls_back_without_a_compiler(monkeypatch, capsys):
     """No compiler: one line on stderr, and the eager step runs."""
     import vmc_torch.learners.compiled as compiled

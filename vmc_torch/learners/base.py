@@ -276,30 +276,32 @@ class Learner:
         outputs: List[Dict[str, torch.Tensor]] = []
         t, next_check = 0, 0
         self.end_lookahead()  # the first step: the chunk's window (no step has looked ahead for it)
-        while t < N:
-            if t == next_check:
-                next_check = t + max(1, self.prepare_chunk(t + t_offset, N - t))
-            # (the last step looks ahead to another view of its own sample: one tensor given twice
-            # would be a graph of its own)
-            u_next = u_steps[t + 1] if t + 1 < N else u_train.select(1, t)
-            outputs.append(self.run_step(step, t_steps[t], u_steps[t], theta_steps[t], plant, u_next,
-                                         **{k: v[t] for k, v in stream_steps.items()}))
-            t += 1
-            if progress is not None:
-                progress.update(1)
-            if t % log_every == 0 or t == N:
-                window = slice(t - len(outputs), t)
-                stats = {k: torch.stack([o[k] for o in outputs]) for k in outputs[0]}  # [n, S, ...]
-                outputs = []
-                if "robot_moves" in stats:
-                    robot_moves = robot_moves + stats["robot_moves"].sum(0)
-                if on_log is not None:
-                    means = {"err_px": ((stats.pop("v1") - u_train[:, window].transpose(0, 1)) * u_half).norm(dim=-1).mean(0)}
-                    x1 = stats.pop("x1")
-                    if x_train is not None:
-                        means["err_mm"] = 1000 * (x1 - x_train[:, window].transpose(0, 1)).norm(dim=-1).mean(0)
-                    means.update({k: v.mean(0) for k, v in stats.items()})
-                    on_log(t + t_offset, means)
+        with step.loop():
+            while t < N:
+                if t == next_check:
+                    next_check = t + max(1, self.prepare_chunk(t + t_offset, N - t))
+                # (the last step looks ahead to another view of its own sample: one tensor given twice
+                # would be a graph of its own)
+                u_next = u_steps[t + 1] if t + 1 < N else u_train.select(1, t)
+                outputs.append(self.run_step(step, t_steps[t], u_steps[t], theta_steps[t], plant, u_next,
+                                             **{k: v[t] for k, v in stream_steps.items()}))
+                t += 1
+                if progress is not None:
+                    progress.update(1)
+                if t % log_every == 0 or t == N:
+                    window = slice(t - len(outputs), t)
+                    stats = {k: torch.stack([o[k] for o in outputs]) for k in outputs[0]}  # [n, S, ...]
+                    outputs = []
+                    if "robot_moves" in stats:
+                        robot_moves = robot_moves + stats["robot_moves"].sum(0)
+                    if on_log is not None:
+                        means = {"err_px": ((stats.pop("v1") - u_train[:, window].transpose(0, 1)) * u_half).norm(dim=-1).mean(0)}
+                        x1 = stats.pop("x1")
+                        if x_train is not None:
+                            means["err_mm"] = 1000 * (x1 - x_train[:, window].transpose(0, 1)).norm(dim=-1).mean(0)
+                        means.update({k: v.mean(0) for k, v in stats.items()})
+                        with step.paused():  # a callback's own compiled code checks every guard
+                            on_log(t + t_offset, means)
         self.end_lookahead()  # a step after fit is not the one the last step looked ahead to
         self.robot_moves_per_sample = robot_moves / max(N, 1)  # [S] robot moves per training sample
         self.compile_seconds = step.compile_seconds
@@ -313,7 +315,7 @@ class Learner:
     def shape_key(self):
         """What a compiled step's graph depends on, besides its inputs: the state's shapes (and a
         learner's windows).  A new key is a (timed) recompile."""
-        return tuple((k, tuple(v.shape)) for k, v in self.state.items())
+        return tuple((k, v.shape) for k, v in self.state.items())
 
     def compilable(self, plant: UnitPlant) -> bool:
         """Whether the step can run compiled with this plant: sensor noise draws from a

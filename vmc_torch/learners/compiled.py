@@ -10,10 +10,20 @@ graphs across runs, so a second run with the same shapes pays only tracing and l
 first call after a shape change that was not seen before) as compile seconds, apart from the
 training time.  Where the platform has no compiler (no C++ compiler for the CPU, no triton for
 CUDA) it says so in one line and runs the eager step.
+
+Inside `StepRunner.loop()` a call under a shape key already run checks only the guards that tell
+the cached graphs apart (dynamo's skip_guard_eval_unsafe stance: every input tensor's dtype, shape
+and strides, and whatever guard failed when a graph was added); the first call under a key checks
+all ~700 (the learner's and the plant's attributes, the options, the modules' functions too).
+Within a fit only the key can change what the skipped ones read (the learner, the plant and the
+options stay as they are), so they would all pass; they cost ~6 % of a one-seed sc step on a
+2-core CPU (scripts/bench_step.py --guards both).
 """
 from __future__ import annotations
 
+import contextlib
 import importlib
+import inspect
 import logging
 import sys
 import time
@@ -22,6 +32,10 @@ from typing import Callable, Dict, Hashable, Optional
 import torch
 
 from ..errors import ConfigError
+
+# torch.compiler.set_stance(skip_guard_eval_unsafe=...) is torch >= 2.7's; older: every guard, always
+_SET_STANCE = getattr(torch.compiler, "set_stance", None)
+_CAN_SKIP_GUARDS = _SET_STANCE is not None and "skip_guard_eval_unsafe" in inspect.signature(_SET_STANCE).parameters
 
 # Inductor inlines a pointwise value into every consumer until it has been read by more than
 # 30 ops; the plant's forward kinematics chain (every joint reads all of the last joint's output)
@@ -134,10 +148,12 @@ class StepRunner:
     """step(t, u_t, theta_t, plant, **streams), compiled or eager.
 
     key(): the learner's shape key (what the compiled graph depends on besides the inputs'
-    shapes); a call under a key not seen before is timed into `compile_seconds`."""
+    shapes); a call under a key not seen before is timed into `compile_seconds`, and checks every
+    guard (in `loop()` the others check only the guards that tell the graphs apart).
+    skip_guards=False: every call checks every guard."""
 
     def __init__(self, step: Callable, key: Callable[[], Hashable], compile: bool, device, log=None,
-                 sync_check: bool = False):
+                 sync_check: bool = False, skip_guards: bool = True):
         self.sync_check = sync_check and torch.device(device).type == "cuda"  # a host sync in a step raises
         self.eager = step
         self.key = key
@@ -151,6 +167,21 @@ class StepRunner:
             if fn is not None:
                 self.fn, self.compiled = fn, True
         self._log = log or _warn
+        self.skip_guards = skip_guards and _CAN_SKIP_GUARDS
+
+    def _stance(self, skip: bool):
+        if not (self.compiled and self.skip_guards):
+            return contextlib.nullcontext()
+        return _SET_STANCE("default", skip_guard_eval_unsafe=skip)
+
+    def loop(self):
+        """The scope of a run of steps (fit's loop; a context manager): no compiled code but the
+        step's may run inside it, except under `paused()`."""
+        return self._stance(True)
+
+    def paused(self):
+        """Inside `loop()`: for code other than the step (a callback), every guard checked."""
+        return self._stance(False)
 
     def __call__(self, *args, **kwargs) -> Dict[str, torch.Tensor]:
         if not self.sync_check:
@@ -169,7 +200,8 @@ class StepRunner:
             return self.fn(*args, **kwargs)
         t0 = time.perf_counter()
         try:
-            out = self.fn(*args, **kwargs)
+            with self._stance(False):  # a new key: every guard
+                out = self.fn(*args, **kwargs)
         except Exception as err:  # the backend failed to build: no state was touched yet
             if not _compile_failure(err):
                 raise

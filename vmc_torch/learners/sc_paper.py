@@ -193,7 +193,7 @@ class SubclusterSOM(Learner):
         return min(remaining, self.slots - most)
 
     def looks_ahead(self) -> bool:
-        return torch.device(self.device).type in LOOKAHEAD_DEVICES and self.n_seeds >= LOOKAHEAD_MIN_SEEDS
+        return self.device.type in LOOKAHEAD_DEVICES and self.n_seeds >= LOOKAHEAD_MIN_SEEDS
 
     def next_window(self, needs: torch.Tensor) -> None:
         """The next step's rows: its winners' counts + 1 (room for Case I / II(c)) summed over the
