@@ -110,6 +110,25 @@ def test_compiled_forward_kinematics_is_the_eager_one(plant64):
     torch.testing.assert_close(got.view(300, 3), plant64.position(theta), rtol=0, atol=1e-15)
 
 
+@pytest.mark.parametrize("rows", (UNROLL_MIN_BATCH - 1, UNROLL_MIN_BATCH))
+def test_compiled_plant_reads_its_constants_as_few_graph_inputs(plant64, rows):
+    """A compiled call pays per input tensor (~3 us each on a 2-core CPU): the plant's image
+    theta -> u reads, besides theta, the robot's stacked W [n, 3, 9], b [n, 9] and tip step
+    [1, 9], the rig's M, T and one packed tensor for Eq. (2) (not one per joint and per camera
+    parameter: 18), and projects as eagerly (both FK forms)."""
+    torch._dynamo.reset()
+    n_inputs = []
+
+    def backend(gm, example_inputs):
+        n_inputs.append(len(example_inputs))
+        return gm.forward
+
+    theta = torch.zeros(rows, plant64.n_joints, dtype=torch.float64)
+    got = torch.compile(plant64.image, fullgraph=True, dynamic=False, backend=backend)(theta)
+    assert n_inputs == [7]
+    torch.testing.assert_close(got, plant64.image(theta), rtol=0, atol=1e-9)
+
+
 def test_compiled_symmetric_products_are_the_definition():
     """sc's sym_products (compiled: the products written out; eagerly a matmul with E) is
     sum_km E_pkm a_k b_m in both, for a != b (the fine step's bilinear term) and a = b (phi)."""

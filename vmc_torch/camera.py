@@ -467,6 +467,17 @@ class FrozenRig:
             self.centre = torch.stack([c._p(k, like) for c in cams for k in ("cx", "cy")])  # [4] px
             self.size = rig.image_size.to(like)  # [4] px
             self.one = torch.ones((), dtype=dtype, device=device)
+            # the pixel map's numbers in one tensor, which a compiled graph reads as views (`_parts`):
+            # one graph input instead of five (each input costs a compiled call ~3 us on a 2-core CPU)
+            self._packed = torch.cat([self.f.flatten(), self.kappa1, self.scale, self.centre, self.one.view(1)])
+
+    def _parts(self):
+        """(f [2, 1], kappa1 [2], scale [4], centre [4], one []) of Eq. (2): the tensors, or under
+        torch.compile the same values as views of `_packed`."""
+        if not torch.compiler.is_compiling():
+            return self.f, self.kappa1, self.scale, self.centre, self.one
+        p = self._packed
+        return p[0:2].view(2, 1), p[2:4], p[4:8], p[8:12], p[12]
 
     def camera_points(self, x: torch.Tensor) -> torch.Tensor:
         """[..., 3] world m -> [..., 2, 3] in each camera's frame."""
@@ -479,8 +490,9 @@ class FrozenRig:
         return self._pixels(self.camera_points(x))
 
     def _pixels(self, x_c: torch.Tensor) -> torch.Tensor:
-        f, kappa1, scale, centre = ((self.f, self.kappa1, self.scale, self.centre) if x_c.dtype == self.f.dtype
-                                    else (t.to(x_c) for t in (self.f, self.kappa1, self.scale, self.centre)))
+        f, kappa1, scale, centre, one = self._parts()
+        f, kappa1, scale, centre, one = ((f, kappa1, scale, centre, one) if x_c.dtype == f.dtype
+                                         else (t.to(x_c) for t in (f, kappa1, scale, centre, one)))
         # pinhole, [..., 2, 2] mm; depth floored at 1 um so a point on or behind the image plane
         # (never `visible`) still projects to finite pixels instead of inf/NaN
         xy_u = f * x_c[..., :2] / x_c[..., 2:3].clamp_min(1e-6)
@@ -489,7 +501,6 @@ class FrozenRig:
         # its error is O(a^2), so FAST_NEWTON_STEPS reach the same root to rounding
         # (no Python numbers in these ops: each would cost a scalar-to-tensor copy, several times
         # the op itself at the plant's batch sizes)
-        one = self.one if x_c.dtype == self.one.dtype else self.one.to(x_c)
         s = torch.reciprocal(a + one)
         for _ in range(FAST_NEWTON_STEPS):
             as2 = a * s * s

@@ -280,7 +280,12 @@ class Robot:
         return list(W.unbind(0)), list(b.unbind(0)), y_tip, tip, kz, ez
 
     def _params(self, dtype):
-        return self._params_c if dtype == self.dtype else self._make_params(dtype)
+        W, b, *rest = self._params_c if dtype == self.dtype else self._make_params(dtype)
+        if torch.compiler.is_compiling():  # W[j], b[j] views inside the graph: 2 graph inputs, not 2 per
+            # joint (eagerly the views are made once; compiled, each input costs ~3 us a call)
+            t = self._t
+            W, b = (t.W_c, t.b_c) if dtype == self.dtype else (t.W.to(dtype), t.b.to(dtype))
+        return W, b, *rest
 
     def position(self, theta: torch.Tensor) -> torch.Tensor:
         """End-link position, fused FK: theta [..., n_learned] rad -> [..., 3] m (theta's dtype)."""
