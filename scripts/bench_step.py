@@ -50,7 +50,8 @@ def main(argv=None) -> None:
     seeds = loaded.meta["seeds"][:n]
     n_train = learner.n_train
     t0 = int(0.8 * n_train) if args.t < 0 else args.t
-    if not 0 <= t0 < n_train - args.warmup - 2 * args.steps - 301:
+    modes = ("skip", "all") if args.guards == "both" else (args.guards,)
+    if not 0 <= t0 < n_train - args.warmup - len(modes) * args.steps - 301:  # each mode runs --steps steps
         raise SystemExit(f"--t {t0} with --steps {args.steps} does not fit in n_train {n_train}")
     theta, _, u = pipeline.make_training_data(plant, seeds, n_train)
     norm = plant.normaliser
@@ -58,7 +59,7 @@ def main(argv=None) -> None:
     streams = pipeline.draw_streams(learner, seeds, n_train)
     uplant = UnitPlant(plant, limiter=learner.limiter)
     runners = {g: StepRunner(learner.step, learner.shape_key, True, plant.device, skip_guards=g == "skip")
-               for g in (("skip", "all") if args.guards == "both" else (args.guards,))}
+               for g in modes}
     ts = torch.arange(n_train, dtype=learner.dtype)
     check = {"next": t0}
 
