@@ -689,6 +689,29 @@ def test_reach_converges_with_exact_jacobian(plant, name):
     torch.testing.assert_close(res.x[0, 0, 0], plant.position(plant.normaliser.theta_from_unit(res.theta[0, 0, 0])))
 
 
+def test_ksom_fine_secant_is_eq12_on_the_reach_copy_of_A(plant):
+    """reach.fine_secant: every fine step after the first takes the A_bar of the one before moved
+    by Eq. (12)'s secant step at eta_a's final value (0.1 here) from that move (computed here by
+    hand); the network is not changed; off, every fine step uses the query's A_bar."""
+    up, th_star, u_star, A, target = _jacobian_setup(plant)
+    lr = _reach_learner("ksom", th_star, u_star, 2 * A)  # a wrong A: the secant step corrects it
+    u = target.view(1, 1, 4)
+    before = {k: v.clone() for k, v in lr.state.items()}
+    net = lr.with_options(fine_secant=True)
+    on, off = net.reach(u, up, "la", fine_steps=3), lr.reach(u, up, "la", fine_steps=3)
+    A_k = lr.query(u, "la", None)[1][0, 0]
+    for k in range(1, 4):  # Eq. (8) with A_k, then Eq. (12) on A_k at rate 0.1
+        th_prev, v_prev = on.theta[k - 1, 0, 0], on.v[k - 1, 0, 0]
+        step = th_prev + A_k @ (target - v_prev)
+        torch.testing.assert_close(on.theta[k, 0, 0], step.clamp(-1, 1), rtol=0, atol=1e-12)
+        dv, dth = on.v[k, 0, 0] - v_prev, on.theta[k, 0, 0] - th_prev
+        A_k = A_k + 0.1 * torch.outer(dth - A_k @ dv, dv) / dv.square().sum()
+    torch.testing.assert_close(on.theta[:2], off.theta[:2], rtol=0, atol=0)  # the first fine step is Eq. (8)'s
+    assert (on.theta[2] - off.theta[2]).abs().max() > 1e-6
+    for k, v in before.items():
+        assert torch.equal(net.state[k], v) and torch.equal(lr.state[k], v), k
+
+
 def test_unit_plant_command_limits(plant):
     th = torch.tensor([[0.5, -0.2, 0.0, 0.9, -1.0, 1.0], [1.2, 0.0, 0.0, 0.0, 0.0, -3.0]], dtype=F64)
     out, outside = UnitPlant(plant, limiter=True).command(th)

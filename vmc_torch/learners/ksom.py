@@ -14,7 +14,8 @@ import torch
 
 from ..criteria import Criterion
 from ..errors import ConfigError
-from .base import Learner, SOMOptions, UnitPlant, per_seed, secant_gain, uniform
+from .base import TEST_TIME, Learner, SOMOptions, UnitPlant, per_seed, secant_gain, uniform
+from .reach import Broyden
 
 
 
@@ -48,6 +49,12 @@ class KSOMOptions(SOMOptions):
     # 4 seeds x 50,000: 0 -> 88.6 mm mean / 50.4 median, 0.01 -> 57.5 / 18.8, 0.1 -> 49.1 / 25.4,
     # 0.3 -> 170.5 / 84.8 after one fine step)
     a_decay: float = 0.1
+    # Eq. (12) during a reach's fine moves (§5.3: "the parameters are updated even during the
+    # testing phase"): each reach moves its own A_bar of Eq. (8) by Eq. (12)'s secant step at
+    # eta_a's final value from every fine move; the network is not changed.  Off: over 20 seeds
+    # the median after 10 fine steps goes 9.39 -> 0.00 mm but the mean after 5 / 20 goes
+    # 115.2 / 142.0 -> 121.2 / 185.2 (reaches that run away run away faster; README, Baselines)
+    fine_secant: bool = field(default=False, metadata=TEST_TIME)
 
     def check(self) -> None:
         super().check()
@@ -174,6 +181,9 @@ class KSOM(Learner):
             # outside answers every target of its cell from a clamped corner
             self.state["theta"].clamp_(-1.0, 1.0)
         return {"v1": v1, "x1": x1, "robot_moves": torch.full_like(gain, 2.0)}  # robot moves: coarse + fine
+
+    def reach_parts(self, own_query: bool = True) -> List:
+        return [Broyden(rate=self.schedules.pairs["eta_a"][1])] if self.fine_secant else []
 
     @torch.no_grad()
     def adapt(self, u: torch.Tensor, result, plant: UnitPlant, criterion=None, theta_current=None) -> None:

@@ -262,10 +262,15 @@ class Backtrack(ReachPart):
 
 class Broyden(ReachPart):
     """Eq. (28) refined: each reach updates its own copy of A from the move it just tried, kept or
-    undone (Broyden's secant update, Eq. 26 at rate 1); the network is not changed."""
+    undone (Broyden's secant update: Eq. 26 at `rate`, 1 by default; ksom: Eq. 12's step at
+    eta_a); the network is not changed."""
+
+    def __init__(self, rate: float = 1.0):
+        self.rate = float(rate)
 
     def learn(self, r: ReachState) -> None:
-        r.A = torch.where(r.restart[..., None, None], r.A, broyden_update(r.A, r.tried - r.theta, r.v_tried - r.v))
+        r.A = torch.where(r.restart[..., None, None], r.A,
+                          broyden_update(r.A, r.tried - r.theta, r.v_tried - r.v, rate=self.rate))
 
 
 # ---------------------------------------------------------------------------------------- helpers
