@@ -12,6 +12,7 @@ seed: 0
 device: cpu
 dtype: float32
 compile: auto  # torch.compile the training step: true | false | auto (runs of >= 20,000 steps; compile_seconds apart)
+steps_per_call: 0  # compiled: training steps per call of one graph, below 8 seeds a process (0 = auto: 1; 4 for long runs, README speed)
 
 hydra:
   run:

@@ -12,7 +12,8 @@ the step compiled and run as `fit` runs it (vmc_torch.learners.compiled.StepRunn
 call that compiles (--warmup steps: every shape a step takes late in training), --blocks blocks of
 --steps / --blocks steps are timed; it prints the ms per step of each block (process CPU time) and
 their minimum. --guards all: every call checks all of dynamo's guards (fit skips those that do not
-tell the cached graphs apart); both: blocks of each, alternately, in one process. --profile adds
+tell the cached graphs apart); both: blocks of each, alternately, in one process. --steps-per-call
+k > 1: each block is a call of Learner.fit on its samples, k steps a compiled call. --profile adds
 torch.profiler's table over 300 more steps (the graph's kernels show with inductor's
 `cpp.enable_kernel_profile` and no cpp_wrapper).
 """
@@ -38,6 +39,8 @@ def main(argv=None) -> None:
     ap.add_argument("--t", type=int, default=-1, help="the step training resumes from (-1: 80 %% of n_train)")
     ap.add_argument("--guards", choices=("skip", "all", "both"), default="skip",
                     help="skip: as fit runs the step; all: every guard every call; both: alternate blocks")
+    ap.add_argument("--steps-per-call", type=int, default=1,
+                    help="k > 1: the blocks run through Learner.fit(compile=True, steps_per_call=k), k steps a graph")
     ap.add_argument("--profile", action="store_true")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -64,6 +67,10 @@ def main(argv=None) -> None:
     check = {"next": t0}
 
     def run(a: int, b: int, runner: StepRunner) -> None:
+        if args.steps_per_call > 1:  # fit's own loop over the samples a..b (it compiles what it has not seen)
+            learner.fit(U[:, a:b], TH[:, a:b], uplant, t_offset=a, compile=True, log_every=b - a,
+                        streams={k: v[:, a:b] for k, v in streams.items()}, steps_per_call=args.steps_per_call)
+            return
         with runner.loop():
             for t in range(a, b):  # fit's loop: the host-side checks between chunks, run_step's look-ahead
                 if t >= check["next"]:

@@ -56,6 +56,8 @@ def main(argv=None) -> None:
     ap.add_argument("--compile", default="off,on", help="off,on | off | on")
     ap.add_argument("--repeat", type=int, default=1)
     ap.add_argument("--workers", type=int, default=0, help="CPU processes (0: pipeline's auto sharding)")
+    ap.add_argument("--steps-per-call", type=int, default=0,
+                    help="compiled steps per call of one graph below 8 seeds a process (0: the default)")
     ap.add_argument("--eval", action="store_true", help="also time isolated evaluation (sc, 20 seeds)")
     ap.add_argument("--eval-test", type=int, default=20_000)
     ap.add_argument("--out", default="results/bench_train.md")
@@ -81,7 +83,7 @@ def main(argv=None) -> None:
                     for r in range(args.repeat):
                         out = pipeline.train(plant, {"name": name}, list(range(S)), args.n_train,
                                              workers=args.workers, compile="true" if comp else "false",
-                                             sync_check=dev.startswith("cuda"))
+                                             sync_check=dev.startswith("cuda"), steps_per_call=args.steps_per_call)
                         runs.append((out.train_seconds, out.compile_seconds))
                         print(f"{dev} {name} S={S} compile={'on' if comp else 'off'} run {r}: "
                               f"train {out.train_seconds:.2f} s, compile {out.compile_seconds:.2f} s",

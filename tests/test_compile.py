@@ -223,6 +223,58 @@ def test_fit_compiles_one_graph_per_window(plant64, name, monkeypatch):
     _assert_close(lr_e.state, lr_c.state)
 
 
+class _Steps:
+    """A progress bar that records how many steps each of fit's calls advanced."""
+
+    def __init__(self):
+        self.n = []
+
+    def update(self, n):
+        self.n.append(n)
+
+
+@pytest.mark.parametrize("name", LEARNERS)
+def test_fit_in_blocks_of_steps_is_the_one_step_fit(plant64, name, monkeypatch):
+    """fit(compile=True, steps_per_call=4): blocks of 4 steps in one graph (Learner.steps), each
+    chunk cut to a multiple of 4, a block never across a log point (every 50 steps) and the steps
+    left over run eagerly: the state and every logged mean are the one-step fit's (traced with
+    aot_eager; 203 steps), and every graph is a shape key timed as compiling."""
+    import vmc_torch.learners.compiled as compiled
+    from torch._dynamo.utils import counters
+
+    trace = lambda fn, device, fallback, log=None: torch.compile(fn, fullgraph=True, dynamic=False, backend="aot_eager")
+    monkeypatch.setattr(compiled, "compile_function", trace)
+    monkeypatch.setattr(linalg, "UNROLL_MIN_BATCH", 10**9)  # the eager forms: the states compare to 1e-5
+    torch._dynamo.reset()
+    runs = {}
+    for k in (1, 4):
+        lr, up, U, TH, st = _setup(plant64, name, n=203)
+        logged, bar = [], _Steps()
+        counters.clear()
+        lr.fit(U, TH, up, streams=st, compile=True, steps_per_call=k, progress=bar, log_every=50,
+               on_log=lambda t, means: logged.append((t, {m: v.clone() for m, v in means.items()})))
+        assert lr.compiled and not lr.looks_ahead()
+        assert counters["stats"]["unique_graphs"] == lr.compiles, (dict(counters["stats"]), lr.compiles)
+        runs[k] = lr, logged, bar.n
+    (lr1, log1, n1), (lr4, log4, n4) = runs[1], runs[4]
+    assert n1 == [1] * 203 and sum(n4) == 203 and set(n4) == {1, 4}
+    assert 4 * n4.count(4) >= 150, n4  # most steps ran in blocks
+    assert [t for t, _ in log4] == [t for t, _ in log1] == [50, 100, 150, 200, 203]
+    for (_, a), (_, b) in zip(log1, log4):
+        _assert_close(a, b)
+    _assert_close(lr1.state, lr4.state)
+
+
+def test_steps_per_call_must_be_a_positive_integer():
+    from vmc_torch.errors import ConfigError
+    from vmc_torch.learners.compiled import STEPS_PER_CALL, check_steps_per_call
+
+    assert check_steps_per_call(0) == STEPS_PER_CALL == 1 and check_steps_per_call(3) == 3
+    for bad in (-1, 2.5, True, "4"):
+        with pytest.raises(ConfigError, match="steps_per_call must be an integer >= 1"):
+            check_steps_per_call(bad)
+
+
 def test_step_runner_checks_every_guard_under_a_new_key(monkeypatch):
     """Inside loop() a call under a key already run checks only the guards that tell the graphs
     apart; a call under a new key checks them all. A step whose graph bakes in a Python value

@@ -113,6 +113,7 @@ class TrainApp:
     threads: int = 0  # torch CPU threads; 0 = auto: 1 for up to 2 seeds (small tensors), all cores for more
     compile: str = "auto"  # the training step through torch.compile: true | false | auto (on for runs long enough to repay compiling, README speed)
     workers: int = 0  # CPU: processes that each train a shard of the seeds in one pass; 0 = auto (one per core for > 2 seeds)
+    steps_per_call: int = 0  # compiled training steps per call of one graph (fewer than 8 seeds a process); 0 = auto (1; README speed)
 
 
 @dataclass
@@ -212,9 +213,10 @@ def validate_train_app(cfg) -> None:
     check_positive("workers", cfg.workers, minimum=0)  # 0: auto
     if cfg.seed < 0:
         raise ConfigError(f"seed must be >= 0, got {cfg.seed}")
-    from .learners.compiled import compile_setting
+    from .learners.compiled import check_steps_per_call, compile_setting
 
     compile_setting(cfg.compile)  # true | false | auto, one line otherwise
+    check_steps_per_call(cfg.steps_per_call)
     eval_compile(cfg.eval.compile, "eval.compile")
     from .learners import get_learner
     from .learners.base import make_options

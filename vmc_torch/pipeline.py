@@ -78,7 +78,7 @@ class Trained:
 
 def train(plant: Plant, model: Mapping, seeds: Sequence[int], n_train: int, *, noise_seed: Optional[int] = None,
           workers: int = 0, log_dir: Optional[Path] = None, log_every: int = 500, progress: bool = False,
-          compile="false", sync_check: bool = False) -> Trained:
+          compile="false", sync_check: bool = False, steps_per_call: int = 0) -> Trained:
     """Train one network per seed on its own data stream of n_train samples.
 
     model: {name, **options} (see each learner's Options); noise_seed: the sensor-noise stream's
@@ -86,8 +86,9 @@ def train(plant: Plant, model: Mapping, seeds: Sequence[int], n_train: int, *, n
     seeds, see shard_seeds); log_dir: TensorBoard events into log_dir/tb/seed_<k> (None: none);
     compile: true | false | auto (or a bool): the training step compiled by torch.compile
     (vmc_torch.learners.compiled; auto: for runs long enough to repay it; falls back to the eager
-    step, with a one-line message, where the platform has no compiler); sync_check:
-    on CUDA every training step runs under torch.cuda.set_sync_debug_mode("error")."""
+    step, with a one-line message, where the platform has no compiler); steps_per_call: compiled
+    steps per call of one graph (Learner.fit; 0: the default, learners.compiled.STEPS_PER_CALL);
+    sync_check: on CUDA every training step runs under torch.cuda.set_sync_debug_mode("error")."""
     seeds = list(seeds)
     noise_seed = seeds[0] if noise_seed is None else noise_seed
     compile = resolve_compile(compile, plant.device, n_train)
@@ -96,10 +97,10 @@ def train(plant: Plant, model: Mapping, seeds: Sequence[int], n_train: int, *, n
     shards = [seeds] if get_learner(name).model_based else shard_seeds(seeds, workers, plant.device)
     if len(shards) == 1:
         return _train_batch(plant, model, seeds, n_train, noise_seed, log_dir, log_every, progress, compile,
-                            sync_check)
+                            sync_check, steps_per_call)
     t0 = time.perf_counter()
     _FORKED.update(plant=plant, model=dict(model), n_train=n_train, noise_seed=noise_seed, log_dir=log_dir,
-                   log_every=log_every, compile=compile)
+                   log_every=log_every, compile=compile, steps_per_call=steps_per_call)
     try:  # fork: the workers share the plant as it is (nothing is re-imported or pickled)
         with multiprocessing.get_context("fork").Pool(len(shards)) as pool:
             parts = pool.starmap(_train_shard, [(sh, progress and i == 0) for i, sh in enumerate(shards)])
@@ -157,13 +158,13 @@ def _train_shard(seeds, progress):
     if a["compile"]:
         compile_in_process()
     out = _train_batch(a["plant"], a["model"], seeds, a["n_train"], a["noise_seed"], a["log_dir"], a["log_every"],
-                       progress, a["compile"])
+                       progress, a["compile"], steps_per_call=a["steps_per_call"])
     return ({k: v.cpu() for k, v in out.learner.state_dict().items()}, out.learner.robot_moves_per_sample.cpu(),
             out.data_seconds, out.compile_seconds, out.compiled)
 
 
 def _train_batch(plant, model, seeds, n_train, noise_seed, log_dir, log_every, progress, compile=False,
-                 sync_check=False) -> Trained:
+                 sync_check=False, steps_per_call=0) -> Trained:
     """Data, then every seed of `seeds` trained in one pass (per-seed TensorBoard scalars)."""
     from .tb import RunLogger
 
@@ -191,7 +192,7 @@ def _train_batch(plant, model, seeds, n_train, noise_seed, log_dir, log_every, p
     on_log = (lambda t, means: logger.train_scalars(t, means, learner)) if logger is not None else None
     learner.fit(norm.u_to_unit(u), norm.theta_to_unit(theta), uplant, x_train=x, streams=streams,
                 on_log=on_log, log_every=log_every, progress=bar, compile=compile,
-                sync_check=sync_check)
+                sync_check=sync_check, steps_per_call=steps_per_call)
     if device.type == "cuda":
         torch.cuda.synchronize()
     compile_seconds = learner.compile_seconds

@@ -38,7 +38,7 @@ def main(cfg) -> None:
     seeds = [cfg.seed + k for k in range(cfg.n_seeds)]
     run = pipeline.train(plant, model, seeds, cfg.data.n_train, noise_seed=cfg.seed, workers=cfg.workers,
                          log_dir=run_dir if cfg.log.tensorboard else None, log_every=cfg.log.every,
-                         progress=cfg.log.progress, compile=cfg.compile)
+                         progress=cfg.log.progress, compile=cfg.compile, steps_per_call=cfg.steps_per_call)
     learner = run.learner
     pipeline.save(run_dir / "checkpoint.safetensors", learner, plant, seeds, config)
 

@@ -243,20 +243,37 @@ class Learner:
         self.next_window(out.pop("next_needs"))
         return out
 
+    def steps(self, t, u, theta, plant: UnitPlant, **streams) -> Dict[str, torch.Tensor]:
+        """k consecutive steps in one call (compiled: one graph, so the per-call cost of entering
+        compiled code is paid once for k steps): t [k], u [S, k, 4], theta [S, k, n], streams
+        [S, k, ...] -> each of `step`'s outputs stacked, [k, S, ...].  Not for a learner that
+        looks ahead (its host side sizes every step)."""
+        outs = [self.step(t[i], u[:, i], theta[:, i], plant, **{k: v[:, i] for k, v in streams.items()})
+                for i in range(t.shape[0])]  # the k steps of one graph, not a batch axis
+        return {k: torch.stack([o[k] for o in outs]) for k in outs[0]}
+
+    def block_size(self, steps_per_call: int, compiled: bool) -> int:
+        """Steps `fit` runs per call: steps_per_call where the step runs compiled and the learner
+        does not look ahead, else 1."""
+        return steps_per_call if compiled and not self.looks_ahead() else 1
+
     @torch.no_grad()
     def fit(self, u_train: torch.Tensor, theta_train: torch.Tensor, plant: UnitPlant,
             x_train: Optional[torch.Tensor] = None,
             on_log: Optional[Callable[[int, Dict[str, torch.Tensor]], None]] = None, log_every: int = 1000,
             progress=None, t_offset: int = 0, streams: Optional[Dict[str, torch.Tensor]] = None,
-            compile: bool = False, sync_check: bool = False) -> None:
+            compile: bool = False, sync_check: bool = False, steps_per_call: int = 1) -> None:
         """Train on the data streams u_train [S, N, 4], theta_train [S, N, 6] (unit), one sample per
         seed per step.  on_log(t, means) gets per-seed running means [S] every log_every steps:
         err_px (the step's fine move vs its target) and, given x_train [S, N, 3] m, err_mm.
         streams: the learner's random streams [S, N, ...] (see draw_streams).  compile: run the
         step compiled by torch.compile(fullgraph=True, dynamic=False), one graph per shape_key
         (see vmc_torch.learners.compiled); the seconds spent compiling are `self.compile_seconds`.
+        steps_per_call: compiled, and where the learner does not look ahead, this many steps per
+        call of one graph (`steps`; each chunk of prepare_chunk is cut to a multiple of it, and
+        the steps left at the end of training run eagerly).
         sync_check (CUDA): every step runs under torch.cuda.set_sync_debug_mode("error")."""
-        from .compiled import StepRunner
+        from .compiled import StepRunner, check_steps_per_call
 
         streams = streams or {}
         check_last_dim(u_train, 4, "u_train")
@@ -268,29 +285,44 @@ class Learner:
         robot_moves = torch.zeros(S, device=self.device, dtype=self.dtype)
         step = StepRunner(self.step, self.shape_key, compile and self.compilable(plant), self.device,
                           sync_check=sync_check)
+        block = self.block_size(check_steps_per_call(steps_per_call), step.compiled)
+        if block > 1:  # the k-step graph instead of the one-step one (which then runs only eagerly)
+            step = StepRunner(self.steps, self.shape_key, True, self.device, sync_check=sync_check)
+            block = block if step.compiled else 1
         ts = torch.arange(t_offset, t_offset + N, device=self.device, dtype=torch.float64).to(self.dtype)  # [N]
         # one step's inputs as views made at once (unbind), its outputs kept and reduced every
         # log_every steps: the loop adds no eager op per step (logging cost ~0.03 ms a step, sc, 1 seed)
         t_steps, u_steps, theta_steps = ts.unbind(0), u_train.unbind(1), theta_train.unbind(1)
         stream_steps = {k: v.unbind(1) for k, v in streams.items()}
-        outputs: List[Dict[str, torch.Tensor]] = []
-        t, next_check = 0, 0
+        outputs: List[Dict[str, torch.Tensor]] = []  # a step's [S, ...] or a block's [k, S, ...]
+        t, next_check, next_log = 0, 0, min(log_every, N)
         self.end_lookahead()  # the first step: the chunk's window (no step has looked ahead for it)
         with step.loop():
             while t < N:
                 if t == next_check:
-                    next_check = t + max(1, self.prepare_chunk(t + t_offset, N - t))
-                # (the last step looks ahead to another view of its own sample: one tensor given twice
-                # would be a graph of its own)
-                u_next = u_steps[t + 1] if t + 1 < N else u_train.select(1, t)
-                outputs.append(self.run_step(step, t_steps[t], u_steps[t], theta_steps[t], plant, u_next,
-                                             **{k: v[t] for k, v in stream_steps.items()}))
-                t += 1
+                    n = max(1, self.prepare_chunk(t + t_offset, N - t))
+                    next_check = t + (n - n % block if n >= block else n)
+                if block > 1 and t + block <= min(next_check, next_log):
+                    self.before_step()
+                    outputs.append(step(ts[t:t + block], u_train[:, t:t + block], theta_train[:, t:t + block], plant,
+                                        **{name: v[:, t:t + block] for name, v in streams.items()}))
+                    n = block
+                else:
+                    # (the last step looks ahead to another view of its own sample: one tensor given
+                    # twice would be a graph of its own)
+                    u_next = u_steps[t + 1] if t + 1 < N else u_train.select(1, t)
+                    out = self.run_step(step if block == 1 else self.step, t_steps[t], u_steps[t], theta_steps[t],
+                                        plant, u_next, **{name: v[t] for name, v in stream_steps.items()})
+                    outputs.append({name: v.unsqueeze(0) for name, v in out.items()} if block > 1 else out)
+                    n = 1
+                t += n
                 if progress is not None:
-                    progress.update(1)
-                if t % log_every == 0 or t == N:
-                    window = slice(t - len(outputs), t)
-                    stats = {k: torch.stack([o[k] for o in outputs]) for k in outputs[0]}  # [n, S, ...]
+                    progress.update(n)
+                if t == next_log:
+                    next_log = min(t + log_every, N)
+                    join = torch.cat if block > 1 else torch.stack
+                    stats = {name: join([o[name] for o in outputs]) for name in outputs[0]}  # [n, S, ...]
+                    window = slice(t - stats["v1"].shape[0], t)
                     outputs = []
                     if "robot_moves" in stats:
                         robot_moves = robot_moves + stats["robot_moves"].sum(0)
