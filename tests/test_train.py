@@ -115,6 +115,9 @@ def _assert_one_line_error(proc, *needles):
     ("model.a_init=zeros", "a_init"),
     ("model.eta_w=[0,1]", "model.eta_w"),
     ("eval.compile=maybe", "eval.compile must be one of true | false | auto, got 'maybe'"),
+    ("steps_per_call=-1", "steps_per_call must be an integer >= 1"),
+    ("steps_per_call=abc", "steps_per_call=abc: Value 'abc' of type 'str' could not be converted to Integer"),
+    ("model.limiter=maybe", "model.limiter=maybe: Value 'maybe' is not a valid bool"),
 ])
 def test_train_bad_config_is_one_line(tmp_path, override, needle):
     if override == "device=cuda" and torch.cuda.is_available():

@@ -36,6 +36,7 @@ def entry_point(config_name: str) -> Callable:
         def checked():
             check_group_choices(sys.argv[1:])
             check_option_keys(sys.argv[1:], config_name)
+            check_override_types(sys.argv[1:], config_name)
             return run()
 
         return checked
@@ -87,6 +88,27 @@ def check_option_keys(overrides, config_name: str) -> None:
         if option not in known:
             print(f"error: {key} is not {what}. Available: {', '.join(known)}", file=sys.stderr)
             sys.exit(2)
+
+
+def check_override_types(overrides, config_name: str) -> None:
+    """A value the structured config cannot take (`reach.fine_secant=maybe` for a bool, `seed=abc`
+    for an int): one line and exit status 2 instead of Hydra's report.  The overrides are composed
+    once as Hydra will (sweeps, `hydra.` keys and flags are left to Hydra)."""
+    if any(a in ("-m", "--multirun") or a.startswith("--") for a in overrides):
+        return
+    plain = [a for a in overrides if "=" in a and not a.lstrip("+~").startswith(("hydra.", "hydra/"))
+             and "," not in a.partition("=")[2]]
+    from hydra import compose, initialize_config_dir
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    try:
+        with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
+            compose(config_name=config_name, overrides=plain)
+    except (HydraException, OmegaConfBaseException) as err:
+        why = [str(e).strip().splitlines()[0] for e in (err, err.__cause__) if e is not None and str(e).strip()]
+        print(f"error: {': '.join(why)}", file=sys.stderr)
+        sys.exit(2)
 
 
 def _default_choice(config_name: str, group: str):
