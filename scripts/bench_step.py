@@ -70,6 +70,7 @@ def main(argv=None) -> None:
         if args.steps_per_call > 1:  # fit's own loop over the samples a..b (it compiles what it has not seen)
             learner.fit(U[:, a:b], TH[:, a:b], uplant, t_offset=a, compile=True, log_every=b - a,
                         streams={k: v[:, a:b] for k, v in streams.items()}, steps_per_call=args.steps_per_call)
+            runner.compiles = max(runner.compiles, learner.compiles)  # the shape keys a fit call ran
             return
         with runner.loop():
             for t in range(a, b):  # fit's loop: the host-side checks between chunks, run_step's look-ahead

@@ -58,9 +58,9 @@ COMPILE_SETTINGS = ("true", "false", "auto")
 # training steps per compiled call where the learner does not look ahead (fewer than
 # LOOKAHEAD_MIN_SEEDS seeds a process): entering compiled code (dynamo's frame, the graph's inputs
 # and outputs) costs ~0.1-0.25 ms a call on a 2-core CPU, a third of a one-seed sc step, and k
-# steps in one graph pay it once.  One seed, 50,000 samples, Intel Xeon: k = 4 trains in 15.66 s
-# instead of 21.04 s, but its graphs compile in 664 s cold (108 s) and 34 s warm (12 s), so it
-# pays only on runs of some 200,000 steps and more with a warm cache: opt-in
+# steps in one graph pay it once.  One seed, 50,000 samples, Intel Xeon: k = 4 trains in 12-16 s
+# instead of 17-21 s, but its graphs compile in 664 s cold (108 s) and 24-34 s warm (9-12 s), so
+# it pays only on runs of some 200,000 steps and more with a warm cache: opt-in
 STEPS_PER_CALL = 1
 
 
