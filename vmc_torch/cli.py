@@ -98,6 +98,8 @@ def check_override_types(overrides, config_name: str) -> None:
         return
     plain = [a for a in overrides if "=" in a and not a.lstrip("+~").startswith(("hydra.", "hydra/"))
              and "," not in a.partition("=")[2]]
+    if not plain:  # nothing of the user's to merge: no second composition at start-up
+        return
     from hydra import compose, initialize_config_dir
     from hydra.errors import HydraException
     from omegaconf.errors import OmegaConfBaseException
