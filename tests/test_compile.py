@@ -48,6 +48,15 @@ def _train(lr, up, U, TH, streams, step):
     return lr.state
 
 
+def _trace(backend):
+    """compile_function tracing with `backend` (seconds, not inductor's minutes; StepRunner's capture kept)."""
+    def trace(fn, device, fallback, log=None, capture=None):
+        if capture is not None:
+            capture.around(backend)
+        return torch.compile(fn, fullgraph=True, dynamic=False, backend=capture or backend)
+    return trace
+
+
 def _assert_close(a, b, tol=1e-5):
     assert a.keys() == b.keys()
     for k in a:
@@ -208,7 +217,7 @@ def test_fit_compiles_one_graph_per_window(plant64, name, monkeypatch):
     import vmc_torch.learners.sc_paper as sc_paper
     from torch._dynamo.utils import counters
 
-    trace = lambda fn, device, fallback, log=None: torch.compile(fn, fullgraph=True, dynamic=False, backend="aot_eager")
+    trace = _trace("aot_eager")
     monkeypatch.setattr(compiled, "compile_function", trace)
     monkeypatch.setattr(linalg, "UNROLL_MIN_BATCH", 10**9)  # the eager forms: the states compare to 1e-5
     monkeypatch.setattr(sc_paper, "LOOKAHEAD_MIN_SEEDS", 2)  # 2 seeds look ahead
@@ -242,7 +251,7 @@ def test_fit_in_blocks_of_steps_is_the_one_step_fit(plant64, name, monkeypatch):
     import vmc_torch.learners.compiled as compiled
     from torch._dynamo.utils import counters
 
-    trace = lambda fn, device, fallback, log=None: torch.compile(fn, fullgraph=True, dynamic=False, backend="aot_eager")
+    trace = _trace("aot_eager")
     monkeypatch.setattr(compiled, "compile_function", trace)
     monkeypatch.setattr(linalg, "UNROLL_MIN_BATCH", 10**9)  # the eager forms: the states compare to 1e-5
     torch._dynamo.reset()
@@ -265,6 +274,84 @@ def test_fit_in_blocks_of_steps_is_the_one_step_fit(plant64, name, monkeypatch):
     _assert_close(lr1.state, lr4.state)
 
 
+@pytest.mark.parametrize("name,ahead", [("ksom", False), ("sc_paper", True), ("sc", False), ("sc", True)])
+def test_fit_calls_its_graphs_without_dynamo_bit_for_bit(plant64, name, ahead, monkeypatch):
+    """Inside fit a shape key's later calls replay its graph without dynamo (DirectCalls): over
+    203 steps (log points every 50, whose callback makes each key go through dynamo again; sc with
+    and without the look-ahead's pack sizes) the state and every logged mean are those of the fit
+    that calls dynamo every time, bit for bit, and most steps were replayed."""
+    import vmc_torch.learners.compiled as compiled
+    import vmc_torch.learners.sc_paper as sc_paper
+
+    monkeypatch.setattr(compiled, "compile_function", _trace("aot_eager"))
+    monkeypatch.setattr(sc_paper, "LOOKAHEAD_MIN_SEEDS", 2 if ahead else 8)
+    torch._dynamo.reset()
+    runs = {}
+    for direct in (False, True):
+        monkeypatch.setattr(compiled, "DIRECT_CALLS", direct)
+        lr, up, U, TH, st = _setup(plant64, name, n=203)
+        logged = []
+        lr.fit(U, TH, up, streams=st, compile=True, log_every=50,
+               on_log=lambda t, means: logged.append({m: v.clone() for m, v in means.items()}))
+        assert lr.compiled and lr.looks_ahead() == ahead
+        runs[direct] = lr, logged
+    (lr0, log0), (lr1, log1) = runs[False], runs[True]
+    assert lr0.direct_calls == 0 and lr1.direct_calls >= 150, lr1.direct_calls
+    assert lr0.state.keys() == lr1.state.keys()
+    for k in lr0.state:
+        assert torch.equal(lr0.state[k], lr1.state[k]), k
+    assert len(log0) == len(log1) == 5
+    for a, b in zip(log0, log1):
+        assert all(torch.equal(a[m], b[m]) for m in a), a
+
+
+def test_a_step_that_changes_more_than_the_state_runs_through_dynamo(monkeypatch):
+    """DirectCalls refuses a step whose effects the graph does not show (here a list it appends
+    to, and a step returning a Python number): those keys run through dynamo every call, as with
+    direct=False (a list dynamo rebuilds as it was traced: the skipped guards' contract, which a
+    step that changes more than the state breaks)."""
+    import vmc_torch.learners.compiled as compiled
+
+    monkeypatch.setattr(compiled, "compile_function", _trace("eager"))
+
+    class Counter:
+        def __init__(self):
+            self.state = {"x": torch.zeros(3)}
+            self.calls = []
+
+        def step(self, t, bump):
+            self.state["x"] = self.state["x"] + t
+            if bump:
+                self.calls.append(bump)  # a side effect dynamo replays
+            return {"x": self.state["x"] * 2}
+
+        def returns_a_number(self, t, bump):
+            self.state["x"].add_(t)
+            return {"x": self.state["x"] * 2, "n": 3}
+
+    for method in ("step", "returns_a_number"):
+        seen = {}
+        for direct in (True, False):
+            torch._dynamo.reset()
+            c = Counter()
+            runner = StepRunner(getattr(c, method), lambda: 0, compile=True, device="cpu", direct=direct)
+            with runner.loop():
+                outs = [runner(torch.tensor(1.0), 1) for _ in range(4)]
+            assert runner.direct_calls == 0
+            assert outs[-1]["x"].tolist() == [8.0] * 3 and c.state["x"].tolist() == [4.0] * 3
+            seen[direct] = list(c.calls)
+        assert seen[True] == seen[False] == ([1] if method == "step" else []), seen
+    # a step that changes only its state is replayed
+    torch._dynamo.reset()
+    c = Counter()
+    runner = StepRunner(lambda t: c.step(t, 0), lambda: 0, compile=True, device="cpu")
+    assert runner.direct is None  # not bound to a learner: through dynamo
+    runner = StepRunner(c.step, lambda: 0, compile=True, device="cpu")
+    with runner.loop():
+        outs = [runner(torch.tensor(1.0), 0) for _ in range(4)]
+    assert runner.direct_calls == 3 and outs[-1]["x"].tolist() == [8.0] * 3 and c.state["x"].tolist() == [4.0] * 3
+
+
 def test_steps_per_call_must_be_a_positive_integer():
     from vmc_torch.errors import ConfigError
     from vmc_torch.learners.compiled import STEPS_PER_CALL, check_steps_per_call
@@ -282,7 +369,7 @@ def test_step_runner_checks_every_guard_under_a_new_key(monkeypatch):
     the first graph for the second value (x 2 again instead of x 3)."""
     import vmc_torch.learners.compiled as compiled
 
-    trace = lambda fn, device, fallback, log=None: torch.compile(fn, fullgraph=True, dynamic=False, backend="eager")
+    trace = _trace("eager")
     monkeypatch.setattr(compiled, "compile_function", trace)
     torch._dynamo.reset()
     cfg = {"scale": 2.0}

@@ -577,6 +577,22 @@ def test_condition_number_matches_numpy():
     np.testing.assert_allclose(_np(cond), ref, rtol=1e-10)
 
 
+def test_cond_cache_follows_training(plant, data_pairs):
+    """cond(A) is cached for criterion mc; a training step (which changes only the state) and fit
+    drop the cache host-side, so cond() after them is that of the A they left, not the cached one."""
+    u, th = data_pairs
+    lr, _ = _run_sc(plant, u[:, :40], th[:, :40])
+    up = UnitPlant(plant, limiter=True)
+    before = lr.cond().clone()
+    lr.fit(u[:, 40:], th[:, 40:], up, t_offset=40)
+    assert not torch.equal(lr.cond(), before)
+    np.testing.assert_allclose(_np(lr.cond()), _np(condition_number(lr.state["A"])), rtol=1e-12)
+    cached = lr.cond().clone()
+    lr.train_step(59, u[:, 59], th[:, 59], up)
+    assert not torch.equal(lr.cond(), cached)
+    np.testing.assert_allclose(_np(lr.cond()), _np(condition_number(lr.state["A"])), rtol=1e-12)
+
+
 def test_criteria_pick_expected_live_slot():
     centres, A, mask, theta_c = _hand_candidates()
     cond = condition_number(A)

@@ -231,6 +231,11 @@ class Learner:
     def end_lookahead(self) -> None:
         """Forget what the last step looked ahead to (the next step is not the sample it saw)."""
 
+    def state_changed(self) -> None:
+        """Host side, after steps changed the state: drop what was cached from it (a step itself
+        changes nothing but the state, so its compiled graph can be called without dynamo).
+        Default: nothing."""
+
     def run_step(self, step: Callable, t, u_t, theta_t, plant: UnitPlant, u_next: torch.Tensor,
                  **streams) -> Dict[str, torch.Tensor]:
         """One step as `fit` runs it (step: self.step or its compiled form), with the host-side
@@ -238,9 +243,11 @@ class Learner:
         last step: any other tensor)."""
         self.before_step()
         if not self.looks_ahead():
-            return step(t, u_t, theta_t, plant, **streams)
-        out = dict(step(t, u_t, theta_t, plant, u_next=u_next, **streams))
-        self.next_window(out.pop("next_needs"))
+            out = step(t, u_t, theta_t, plant, **streams)
+        else:
+            out = dict(step(t, u_t, theta_t, plant, u_next=u_next, **streams))
+            self.next_window(out.pop("next_needs"))
+        self.state_changed()
         return out
 
     def steps(self, t, u, theta, plant: UnitPlant, **streams) -> Dict[str, torch.Tensor]:
@@ -306,6 +313,7 @@ class Learner:
                     self.before_step()
                     outputs.append(step(ts[t:t + block], u_train[:, t:t + block], theta_train[:, t:t + block], plant,
                                         **{name: v[:, t:t + block] for name, v in streams.items()}))
+                    self.state_changed()
                     n = block
                 else:
                     # (the last step looks ahead to another view of its own sample: one tensor given
@@ -338,6 +346,7 @@ class Learner:
         self.robot_moves_per_sample = robot_moves / max(N, 1)  # [S] robot moves per training sample
         self.compile_seconds = step.compile_seconds
         self.compiles = step.compiles  # the shape keys that compiled (one graph each)
+        self.direct_calls = step.direct_calls  # steps that called their graph without dynamo
         self.compiled = step.compiled
 
     def compact(self) -> None:
@@ -366,7 +375,9 @@ class Learner:
         """One training step on its own: the host-side checks `fit` makes once per chunk, then `step`."""
         self.prepare_chunk(int(t), 1)
         self.before_step()
-        return self.step(torch.as_tensor(t, device=self.device, dtype=self.dtype), u_t, theta_t, plant, **streams)
+        out = self.step(torch.as_tensor(t, device=self.device, dtype=self.dtype), u_t, theta_t, plant, **streams)
+        self.state_changed()
+        return out
 
     def draw_streams(self, n: int, generator: torch.Generator) -> Dict[str, torch.Tensor]:
         """Per-seed random streams a learner's steps consume ([n, ...] each), drawn with the seed's

@@ -18,16 +18,27 @@ all ~700 (the learner's and the plant's attributes, the options, the modules' fu
 Within a fit only the key can change what the skipped ones read (the learner, the plant and the
 options stay as they are), so they would all pass; they cost ~6 % of a one-seed sc step on a
 2-core CPU (scripts/bench_step.py --guards both).
+
+Inside `loop()`, too, a key's later calls skip dynamo altogether (`DirectCalls`): the first call
+under a key runs through dynamo, and a backend around inductor's (`GraphCapture`) shows which
+tensors the graph took (the step's arguments, the learner's state and tensor attributes, constants
+such as the plant's) and which of its outputs the step returned or stored in the state; the later
+calls build the same arguments and call the graph itself. Dynamo's frame (building ~27 inputs from
+attributes, the skipped guards, the outputs' bytecode) cost ~0.2 ms a call, a third of a one-seed sc
+step on a 2-core CPU. A step that changes anything else (an attribute, a container, the plant) is
+not replayed: dynamo runs it every call.
 """
 from __future__ import annotations
 
 import contextlib
+import functools
 import importlib
 import inspect
 import logging
 import sys
 import time
-from typing import Callable, Dict, Hashable, Optional
+from dataclasses import dataclass
+from typing import Any, Callable, Dict, Hashable, List, Optional, Tuple
 
 import torch
 
@@ -60,8 +71,13 @@ COMPILE_SETTINGS = ("true", "false", "auto")
 # and outputs) costs ~0.1-0.25 ms a call on a 2-core CPU, a third of a one-seed sc step, and k
 # steps in one graph pay it once.  One seed, 50,000 samples, Intel Xeon: k = 4 trains in 12-16 s
 # instead of 17-21 s, but its graphs compile in 664 s cold (108 s) and 24-34 s warm (9-12 s), so
-# it pays only on runs of some 200,000 steps and more with a warm cache: opt-in
+# it pays only on runs of some 200,000 steps and more with a warm cache: opt-in (timed before
+# DIRECT_CALLS, which took away most of that per-call cost)
 STEPS_PER_CALL = 1
+# fit calls a shape key's graph without dynamo after its first call (DirectCalls); False: every
+# call through dynamo (bit for bit the same results; 0.15-0.2 ms a call slower on a 2-core Xeon:
+# sc one seed 21.5-22.4 s instead of 13.0-14.8 s, 20 seeds 48.0-51.8 s instead of 43.8-46.3 s)
+DIRECT_CALLS = True
 
 
 def check_steps_per_call(value) -> int:
@@ -143,10 +159,12 @@ def _configure() -> None:
             setattr(dconf, name, RECOMPILE_LIMIT)
 
 
-def compile_function(fn: Callable, device, fallback: str, log=None, backend: str = "inductor") -> Optional[Callable]:
+def compile_function(fn: Callable, device, fallback: str, log=None, backend: str = "inductor",
+                     capture: Optional["GraphCapture"] = None) -> Optional[Callable]:
     """fn through torch.compile(fullgraph=True, dynamic=False) with this package's inductor options,
     or None, after one line `compile=true: <why>; <fallback>`, where inductor cannot compile for
-    `device`.  backend: another torch.compile backend (tests trace with "aot_eager")."""
+    `device`.  backend: another torch.compile backend (tests trace with "aot_eager"); capture: a
+    GraphCapture to see each call of the compiled graphs (StepRunner's direct calls)."""
     options = None
     if backend == "inductor":
         why = compile_support(device)
@@ -155,7 +173,133 @@ def compile_function(fn: Callable, device, fallback: str, log=None, backend: str
             return None
         options = {**INDUCTOR_OPTIONS, **(CPU_OPTIONS if torch.device(device).type == "cpu" else {})}
     _configure()
+    if capture is not None:
+        capture.around(backend, options)
+        backend, options = capture, None
     return torch.compile(fn, fullgraph=True, dynamic=False, backend=backend, options=options)
+
+
+class GraphCapture:
+    """A torch.compile backend around another (inductor with `options`, or any named backend):
+    each graph it compiles is returned wrapped, so that every call leaves (graph, its arguments,
+    its outputs) in `last`."""
+
+    def __init__(self):
+        self.inner: Optional[Callable] = None
+        self.last: Optional[Tuple[Callable, tuple, Any]] = None
+
+    def around(self, backend, options: Optional[dict] = None) -> None:
+        if backend == "inductor":
+            from torch._inductor.compile_fx import compile_fx
+
+            self.inner = functools.partial(compile_fx, config_patches=options or {})
+        else:
+            self.inner = torch._dynamo.lookup_backend(backend) if isinstance(backend, str) else backend
+
+    def __call__(self, gm, example_inputs):
+        graph = self.inner(gm, example_inputs)
+
+        def call(*args):
+            outs = graph(*args)
+            self.last = (graph, args, outs)
+            return outs
+
+        return call
+
+
+@dataclass
+class _Replay:
+    """One shape key's graph and where each of its arguments comes from: ("arg", i), ("kwarg",
+    name) of the call, ("state", key) and ("attr", name) of the learner, or ("const", tensor);
+    state_out: (key, output) the step stored in the state; returned: (name, output)."""
+
+    graph: Callable
+    sources: List[Tuple[str, Any]]
+    state_out: List[Tuple[str, int]]
+    returned: List[Tuple[str, int]]
+
+
+class DirectCalls:
+    """The graphs of a learner's compiled step, called without dynamo (module docstring).
+
+    A key's replay is recorded from a call through dynamo (`before` that call, `record` after),
+    only where the step's effects are all visible to the graph: its arguments are tensors, each
+    from one place; its return value is a dict of the graph's outputs; it rebinds nothing but
+    state entries, to outputs; the learner's other attributes, its containers and the plant are
+    as they were.  Otherwise the key is refused (None) and runs through dynamo."""
+
+    def __init__(self, owner):
+        self.owner = owner
+        self.capture = GraphCapture()
+        self.replays: Dict[Hashable, Optional[_Replay]] = {}
+        self.calls = 0  # calls replayed
+
+    def clear(self) -> None:
+        self.replays.clear()
+
+    def get(self, key) -> Optional[_Replay]:
+        return self.replays.get(key)
+
+    def before(self, args, kwargs):
+        """What `record` compares with: the learner's and the call's non-tensor arguments' attributes."""
+        self.capture.last = None
+        owner = self.owner
+        watched = [owner] + [a for a in (*args, *kwargs.values()) if not isinstance(a, torch.Tensor)]
+        return dict(owner.state), [(obj, _shallow(obj), _containers(obj)) for obj in watched]
+
+    def record(self, key, args, kwargs, out, before) -> None:
+        state0, watched = before
+        last, self.capture.last = self.capture.last, None
+        self.replays[key] = self._replay(last, args, kwargs, out, state0, watched)
+
+    def _replay(self, last, args, kwargs, out, state0, watched) -> Optional[_Replay]:
+        if last is None or not isinstance(out, dict):
+            return None
+        graph, graph_args, outs = last
+        state = self.owner.state
+        if set(state) != set(state0) or not isinstance(outs, (tuple, list)):
+            return None
+        places = [(("arg", i), a) for i, a in enumerate(args) if isinstance(a, torch.Tensor)]
+        places += [(("kwarg", k), v) for k, v in kwargs.items() if isinstance(v, torch.Tensor)]
+        places += [(("state", k), v) for k, v in state0.items()]
+        places += [(("attr", k), v) for k, v in watched[0][1].items() if isinstance(v, torch.Tensor)]
+        sources = []
+        for a in graph_args:
+            hits = [where for where, v in places if v is a]
+            if not isinstance(a, torch.Tensor) or len(hits) > 1:
+                return None
+            sources.append(hits[0] if hits else ("const", a))
+        output = {id(o): j for j, o in enumerate(outs)}
+        state_out = [(k, output.get(id(state[k]))) for k in state if state[k] is not state0[k]]
+        returned = [(name, output.get(id(v))) for name, v in out.items()]
+        if any(j is None for _, j in state_out + returned):
+            return None
+        for obj, attrs, containers in watched:
+            now = _shallow(obj)
+            if now.keys() != attrs.keys() or any(now[k] is not v for k, v in attrs.items()) \
+                    or _containers(obj) != containers:
+                return None
+        return _Replay(graph, sources, state_out, returned)
+
+    def __call__(self, replay: _Replay, args, kwargs) -> Dict[str, torch.Tensor]:
+        state, owner = self.owner.state, self.owner
+        graph_args = [args[w] if kind == "arg" else kwargs[w] if kind == "kwarg" else state[w] if kind == "state"
+                      else getattr(owner, w) if kind == "attr" else w for kind, w in replay.sources]
+        outs = replay.graph(*graph_args)
+        for k, j in replay.state_out:
+            state[k] = outs[j]
+        self.calls += 1
+        return {name: outs[j] for name, j in replay.returned}
+
+
+def _shallow(obj) -> dict:
+    return dict(vars(obj)) if hasattr(obj, "__dict__") else {}
+
+
+def _containers(obj) -> dict:
+    """obj's dict and list attributes but `state`, by their items' identity (a dict's keys and values)."""
+    return {k: [(i, id(x)) for i, x in v.items()] if isinstance(v, dict) else [id(x) for x in v]
+            for k, v in _shallow(obj).items() if isinstance(v, (dict, list)) and k != "state"}
 
 
 class StepRunner:
@@ -163,11 +307,13 @@ class StepRunner:
 
     key(): the learner's shape key (what the compiled graph depends on besides the inputs'
     shapes); a call under a key not seen before is timed into `compile_seconds`, and checks every
-    guard (in `loop()` the others check only the guards that tell the graphs apart).
-    skip_guards=False: every call checks every guard."""
+    guard (in `loop()` the others check only the guards that tell the graphs apart, and a key's
+    calls after its first one call its graph directly: `DirectCalls`, for a step bound to a
+    learner; direct: None = DIRECT_CALLS).  skip_guards=False: every call checks every guard (and runs through
+    dynamo)."""
 
     def __init__(self, step: Callable, key: Callable[[], Hashable], compile: bool, device, log=None,
-                 sync_check: bool = False, skip_guards: bool = True):
+                 sync_check: bool = False, skip_guards: bool = True, direct: Optional[bool] = None):
         self.sync_check = sync_check and torch.device(device).type == "cuda"  # a host sync in a step raises
         self.eager = step
         self.key = key
@@ -176,26 +322,51 @@ class StepRunner:
         self._seen = set()
         self.fn = step
         self.compiled = False
+        self.skip_guards = skip_guards and _CAN_SKIP_GUARDS
+        owner = getattr(step, "__self__", None)
+        direct = DIRECT_CALLS if direct is None else direct
+        use_direct = direct and self.skip_guards and isinstance(getattr(owner, "state", None), dict)
+        self.direct = DirectCalls(owner) if use_direct else None
+        self._in_loop = False
         if compile:
-            fn = compile_function(step, device, "training runs the eager step", log)
+            fn = compile_function(step, device, "training runs the eager step", log,
+                                  capture=self.direct.capture if self.direct else None)
             if fn is not None:
                 self.fn, self.compiled = fn, True
         self._log = log or _warn
-        self.skip_guards = skip_guards and _CAN_SKIP_GUARDS
+
+    @property
+    def direct_calls(self) -> int:
+        """Calls that ran a key's graph without dynamo."""
+        return self.direct.calls if self.direct else 0
 
     def _stance(self, skip: bool):
         if not (self.compiled and self.skip_guards):
             return contextlib.nullcontext()
         return _SET_STANCE("default", skip_guard_eval_unsafe=skip)
 
+    @contextlib.contextmanager
     def loop(self):
         """The scope of a run of steps (fit's loop; a context manager): no compiled code but the
-        step's may run inside it, except under `paused()`."""
-        return self._stance(True)
+        step's may run inside it, except under `paused()`; nothing but the step changes the
+        learner or the plant (the direct calls' replays are dropped when it ends)."""
+        with self._stance(True):
+            self._in_loop = True
+            try:
+                yield
+            finally:
+                self._in_loop = False
+                if self.direct:
+                    self.direct.clear()
 
+    @contextlib.contextmanager
     def paused(self):
-        """Inside `loop()`: for code other than the step (a callback), every guard checked."""
-        return self._stance(False)
+        """Inside `loop()`: for code other than the step (a callback), every guard checked; the
+        next call of each key runs through dynamo again (the callback may change what it reads)."""
+        if self.direct:
+            self.direct.clear()
+        with self._stance(False):
+            yield
 
     def __call__(self, *args, **kwargs) -> Dict[str, torch.Tensor]:
         if not self.sync_check:
@@ -210,8 +381,23 @@ class StepRunner:
         if not self.compiled:
             return self.eager(*args, **kwargs)
         key = self.key()
+        direct = self.direct if self._in_loop else None
+        if direct is not None:
+            replay = direct.get(key)
+            if replay is not None:
+                return direct(replay, args, kwargs)
+            if key in direct.replays:  # refused: dynamo every call
+                direct = None
+        before = direct.before(args, kwargs) if direct is not None else None
         if key in self._seen:
-            return self.fn(*args, **kwargs)
+            out = self.fn(*args, **kwargs)
+        else:
+            out = self._first_call(key, args, kwargs)
+        if direct is not None and self.compiled:
+            direct.record(key, args, kwargs, out, before)
+        return out
+
+    def _first_call(self, key, args, kwargs) -> Dict[str, torch.Tensor]:
         t0 = time.perf_counter()
         try:
             with self._stance(False):  # a new key: every guard

@@ -214,6 +214,9 @@ class SubclusterSOM(Learner):
     def end_lookahead(self) -> None:
         self.ahead = self.step_rows = None
 
+    def state_changed(self) -> None:
+        self._cond = None
+
     def shape_key(self):
         return (super().shape_key(), self.slots if self.step_rows is None else None, self.step_rows)
 
@@ -302,7 +305,6 @@ class SubclusterSOM(Learner):
         for k in self.BANK:
             pack.put(self.state[k], mu, bank[k])
         self.state["count"][self.seeds, mu] = N
-        self._cond = None
         # the sub-cluster this sample fell into: beta, or the new one
         j = pack.row(torch.where(create, N - 1, beta))
         # robot moves this sample cost: a coarse and a fine move for every sub-cluster (+ extra)
