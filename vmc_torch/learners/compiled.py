@@ -71,8 +71,8 @@ COMPILE_SETTINGS = ("true", "false", "auto")
 # and outputs) costs ~0.1-0.25 ms a call on a 2-core CPU, a third of a one-seed sc step, and k
 # steps in one graph pay it once.  One seed, 50,000 samples, Intel Xeon: k = 4 trains in 12-16 s
 # instead of 17-21 s, but its graphs compile in 664 s cold (108 s) and 24-34 s warm (9-12 s), so
-# it pays only on runs of some 200,000 steps and more with a warm cache: opt-in (timed before
-# DIRECT_CALLS, which took away most of that per-call cost)
+# it pays only on runs of some 200,000 steps and more with a warm cache: opt-in (with
+# DIRECT_CALLS: 13.6-14.1 s against 16.5-17.0 s, compile 27-28 s against 10-11 s warm)
 STEPS_PER_CALL = 1
 # fit calls a shape key's graph without dynamo after its first call (DirectCalls); False: every
 # call through dynamo (bit for bit the same results; 0.15-0.2 ms a call slower on a 2-core Xeon:
