@@ -309,8 +309,8 @@ class StepRunner:
     shapes); a call under a key not seen before is timed into `compile_seconds`, and checks every
     guard (in `loop()` the others check only the guards that tell the graphs apart, and a key's
     calls after its first one call its graph directly: `DirectCalls`, for a step bound to a
-    learner; direct: None = DIRECT_CALLS).  skip_guards=False: every call checks every guard (and runs through
-    dynamo)."""
+    learner; direct: None = DIRECT_CALLS).  skip_guards=False: every call checks every guard
+    (and runs through dynamo)."""
 
     def __init__(self, step: Callable, key: Callable[[], Hashable], compile: bool, device, log=None,
                  sync_check: bool = False, skip_guards: bool = True, direct: Optional[bool] = None):
