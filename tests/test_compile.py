@@ -182,8 +182,8 @@ def test_step_with_the_written_out_forms_matches_eager(plant64, name):
 @pytest.mark.skipif(compile_support("cpu") is not None, reason=f"inductor cannot compile here: {compile_support('cpu')}")
 @pytest.mark.parametrize("options", [dict(quadratic=False), {}])
 def test_fit_compiled_with_inductor_matches_eager(plant64, options):
-    """Learner.fit(compile=True) (inductor, fullgraph) trains sc to the eager state: to 1e-5 with the
-    linear RLS. The quadratic RLS (default) is a feedback loop that amplifies rounding (inductor
+    """Learner.fit(compile=True) (inductor, fullgraph; a key's later calls replayed without dynamo)
+    trains sc to the eager state: to 1e-5 with the linear RLS. The quadratic RLS (default) is a feedback loop that amplifies rounding (inductor
     fuses and reorders sums): a 1e-15 relative change of the inputs alone moves its eager A by
     ~1e-4 after these 200 steps (linear: 5e-8), so there compiled and eager may differ by no more
     than 100x what that input rounding does (and 1e-5 at least)."""
@@ -197,6 +197,7 @@ def test_fit_compiled_with_inductor_matches_eager(plant64, options):
     lr_c.fit(U, TH, up, streams=st, compile=True)
     assert lr_c.compiled, "fit(compile=True) fell back to the eager step"
     assert lr_c.compile_seconds > 0
+    assert lr_c.direct_calls >= N_STEPS - 2 * lr_c.compiles, lr_c.direct_calls  # inductor's graphs replayed too
     # every graph dynamo made is a shape key the runner timed as compiling (none hid in train_seconds)
     assert counters["stats"]["unique_graphs"] == lr_c.compiles, (dict(counters["stats"]), lr_c.compiles)
     if options.get("quadratic", True) is False:
