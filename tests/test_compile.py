@@ -11,7 +11,7 @@ import torch
 
 from vmc_torch import linalg
 from vmc_torch.learners import UnitPlant, build_learner
-from vmc_torch.learners.compiled import StepRunner, compile_support
+from vmc_torch.learners.compiled import GraphCapture, StepRunner, compile_support
 from vmc_torch.linalg import UNROLL_MIN_BATCH, register_compile_ops
 from vmc_torch.pipeline import make_training_data, seed_generators
 from vmc_torch.plant import Plant
@@ -50,10 +50,9 @@ def _train(lr, up, U, TH, streams, step):
 
 def _trace(backend):
     """compile_function tracing with `backend` (seconds, not inductor's minutes; StepRunner's capture kept)."""
-    def trace(fn, device, fallback, log=None, capture=None):
-        if capture is not None:
-            capture.around(backend)
-        return torch.compile(fn, fullgraph=True, dynamic=False, backend=capture or backend)
+    def trace(fn, device, fallback, log=None, capture=False):
+        capturing = GraphCapture.around(backend) if capture else backend
+        return torch.compile(fn, fullgraph=True, dynamic=False, backend=capturing)
     return trace
 
 
@@ -304,6 +303,24 @@ def test_fit_calls_its_graphs_without_dynamo_bit_for_bit(plant64, name, ahead, m
     assert len(log0) == len(log1) == 5
     for a, b in zip(log0, log1):
         assert all(torch.equal(a[m], b[m]) for m in a), a
+
+
+def test_a_second_fit_reuses_the_first_fits_graphs(plant64, monkeypatch):
+    """Each fit makes a StepRunner of its own; the capturing backend is one object per backend and
+    options, so dynamo's cache (a graph per backend object) serves the next fit of the process:
+    it traces nothing again, and its steps are replayed from its second call on."""
+    import vmc_torch.learners.compiled as compiled
+    from torch._dynamo.utils import counters
+
+    monkeypatch.setattr(compiled, "compile_function", _trace("aot_eager"))
+    torch._dynamo.reset()
+    lr, up, U, TH, st = _setup(plant64, "ksom", n=60)
+    counters.clear()
+    lr.fit(U[:, :30], TH[:, :30], up, compile=True)
+    graphs = counters["stats"]["unique_graphs"]
+    lr.fit(U[:, 30:], TH[:, 30:], up, compile=True, t_offset=30)
+    assert graphs >= 1 and counters["stats"]["unique_graphs"] == graphs
+    assert lr.direct_calls == 29 and GraphCapture.around("aot_eager") is GraphCapture.around("aot_eager")
 
 
 def test_a_step_that_changes_more_than_the_state_runs_through_dynamo(monkeypatch):

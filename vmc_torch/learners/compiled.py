@@ -160,11 +160,11 @@ def _configure() -> None:
 
 
 def compile_function(fn: Callable, device, fallback: str, log=None, backend: str = "inductor",
-                     capture: Optional["GraphCapture"] = None) -> Optional[Callable]:
+                     capture: bool = False) -> Optional[Callable]:
     """fn through torch.compile(fullgraph=True, dynamic=False) with this package's inductor options,
     or None, after one line `compile=true: <why>; <fallback>`, where inductor cannot compile for
-    `device`.  backend: another torch.compile backend (tests trace with "aot_eager"); capture: a
-    GraphCapture to see each call of the compiled graphs (StepRunner's direct calls)."""
+    `device`.  backend: another torch.compile backend (tests trace with "aot_eager"); capture:
+    through the GraphCapture of that backend and options (StepRunner's direct calls)."""
     options = None
     if backend == "inductor":
         why = compile_support(device)
@@ -173,35 +173,44 @@ def compile_function(fn: Callable, device, fallback: str, log=None, backend: str
             return None
         options = {**INDUCTOR_OPTIONS, **(CPU_OPTIONS if torch.device(device).type == "cpu" else {})}
     _configure()
-    if capture is not None:
-        capture.around(backend, options)
-        backend, options = capture, None
+    if capture:
+        backend, options = GraphCapture.around(backend, options), None
     return torch.compile(fn, fullgraph=True, dynamic=False, backend=backend, options=options)
 
 
 class GraphCapture:
     """A torch.compile backend around another (inductor with `options`, or any named backend):
     each graph it compiles is returned wrapped, so that every call leaves (graph, its arguments,
-    its outputs) in `last`."""
+    its outputs) in `GraphCapture.last` (one slot per process: compiled calls do not overlap).
+    `around` gives one instance per backend and options, so that dynamo's cache, which holds a
+    graph for the backend object it was compiled with, serves every fit of a process (a new
+    instance per fit would trace the step again)."""
 
-    def __init__(self):
-        self.inner: Optional[Callable] = None
-        self.last: Optional[Tuple[Callable, tuple, Any]] = None
+    last: Optional[Tuple[Callable, tuple, Any]] = None
+    _instances: Dict[Hashable, "GraphCapture"] = {}
 
-    def around(self, backend, options: Optional[dict] = None) -> None:
-        if backend == "inductor":
-            from torch._inductor.compile_fx import compile_fx
+    def __init__(self, inner: Callable):
+        self.inner = inner
 
-            self.inner = functools.partial(compile_fx, config_patches=options or {})
-        else:
-            self.inner = torch._dynamo.lookup_backend(backend) if isinstance(backend, str) else backend
+    @classmethod
+    def around(cls, backend, options: Optional[dict] = None) -> "GraphCapture":
+        key = (backend if isinstance(backend, str) else id(backend), tuple(sorted((options or {}).items())))
+        if key not in cls._instances:
+            if backend == "inductor":
+                from torch._inductor.compile_fx import compile_fx
+
+                inner = functools.partial(compile_fx, config_patches=dict(options or {}))
+            else:
+                inner = torch._dynamo.lookup_backend(backend) if isinstance(backend, str) else backend
+            cls._instances[key] = cls(inner)
+        return cls._instances[key]
 
     def __call__(self, gm, example_inputs):
         graph = self.inner(gm, example_inputs)
 
         def call(*args):
             outs = graph(*args)
-            self.last = (graph, args, outs)
+            GraphCapture.last = (graph, args, outs)
             return outs
 
         return call
@@ -230,7 +239,6 @@ class DirectCalls:
 
     def __init__(self, owner):
         self.owner = owner
-        self.capture = GraphCapture()
         self.replays: Dict[Hashable, Optional[_Replay]] = {}
         self.calls = 0  # calls replayed
 
@@ -242,14 +250,14 @@ class DirectCalls:
 
     def before(self, args, kwargs):
         """What `record` compares with: the learner's and the call's non-tensor arguments' attributes."""
-        self.capture.last = None
+        GraphCapture.last = None
         owner = self.owner
         watched = [owner] + [a for a in (*args, *kwargs.values()) if not isinstance(a, torch.Tensor)]
         return dict(owner.state), [(obj, _shallow(obj), _containers(obj)) for obj in watched]
 
     def record(self, key, args, kwargs, out, before) -> None:
         state0, watched = before
-        last, self.capture.last = self.capture.last, None
+        last, GraphCapture.last = GraphCapture.last, None
         self.replays[key] = self._replay(last, args, kwargs, out, state0, watched)
 
     def _replay(self, last, args, kwargs, out, state0, watched) -> Optional[_Replay]:
@@ -329,8 +337,7 @@ class StepRunner:
         self.direct = DirectCalls(owner) if use_direct else None
         self._in_loop = False
         if compile:
-            fn = compile_function(step, device, "training runs the eager step", log,
-                                  capture=self.direct.capture if self.direct else None)
+            fn = compile_function(step, device, "training runs the eager step", log, capture=self.direct is not None)
             if fn is not None:
                 self.fn, self.compiled = fn, True
         self._log = log or _warn
