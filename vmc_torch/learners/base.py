@@ -236,11 +236,11 @@ class Learner:
         changes nothing but the state, so its compiled graph can be called without dynamo).
         Default: nothing."""
 
-    def run_step(self, step: Callable, t, u_t, theta_t, plant: UnitPlant, u_next: torch.Tensor,
+    def run_step(self, step: Callable, t, u_t, theta_t, plant: UnitPlant, u_next: Optional[torch.Tensor],
                  **streams) -> Dict[str, torch.Tensor]:
-        """One step as `fit` runs it (step: self.step or its compiled form), with the host-side
-        work between steps where the learner looks ahead; u_next [S, 4]: the next sample (the
-        last step: any other tensor)."""
+        """One step (or a block of `steps`) as `fit` runs it (step: self.step, self.steps or a
+        compiled form), with the host-side work around it; u_next [S, 4]: the next sample, read
+        where the learner looks ahead (the last step: any other tensor)."""
         self.before_step()
         if not self.looks_ahead():
             out = step(t, u_t, theta_t, plant, **streams)
@@ -309,11 +309,10 @@ class Learner:
                 if t == next_check:
                     n = max(1, self.prepare_chunk(t + t_offset, N - t))
                     next_check = t + (n - n % block if n >= block else n)
-                if block > 1 and t + block <= min(next_check, next_log):
-                    self.before_step()
-                    outputs.append(step(ts[t:t + block], u_train[:, t:t + block], theta_train[:, t:t + block], plant,
-                                        **{name: v[:, t:t + block] for name, v in streams.items()}))
-                    self.state_changed()
+                if block > 1 and t + block <= min(next_check, next_log):  # (a block never looks ahead)
+                    outputs.append(self.run_step(step, ts[t:t + block], u_train[:, t:t + block],
+                                                 theta_train[:, t:t + block], plant, None,
+                                                 **{name: v[:, t:t + block] for name, v in streams.items()}))
                     n = block
                 else:
                     # (the last step looks ahead to another view of its own sample: one tensor given
