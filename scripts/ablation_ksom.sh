@@ -1,32 +1,49 @@
 #!/usr/bin/env bash
-# Ablation of model=ksom (the standard SOM of §3): each row turns one of the chosen defaults off
-# (conf/model/ksom.yaml, vmc_torch/learners/ksom.py), plus the old config; the paper's protocol:
-# 4 seeds, 50,000 training samples, 5,000 test targets, 5 fine steps.
-#   bash scripts/ablation_ksom.sh [OUT_DIR]      (about 12 minutes on an idle 2-core CPU, 25 on a shared one)
+# Ablation of model=ksom (the standard SOM of §3): the defaults (conf/model/ksom.yaml,
+# vmc_torch/learners/ksom.py), the defaults before the explored fine move, the training margin's
+# sweep, then one change each from the defaults without the margin (no_margin), and the old config. 20 seeds (the standard SOM is chaotic: four seeds decide little, README
+# Baselines), 50,000 training samples, 5,000 test targets, 5 fine steps, eager (compile=false: the
+# compiled step rounds differently on each CPU, and the standard SOM turns a rounding into another
+# network).
+#   bash scripts/ablation_ksom.sh [OUT_DIR]      (about 70 minutes on a 2-core CPU)
 set -euo pipefail
 out=${1:-outputs/ablation_ksom}
-train() { name=$1; shift; python -m vmc_torch.train model=ksom n_seeds=4 eval.n_test=5000 log.progress=false \
-  log.figures=false log.tensorboard=false hydra.run.dir=$out/$name "$@"; }
-train all
-train no_limiter model.limiter=false
-train theta_uniform model.theta_init=uniform
-train no_theta_limit model.theta_limit=false
-train sigma01 'model.sigma=[3.0,0.1]'
-train sigma2_05 'model.sigma=[2.0,0.5]'
-train no_decay model.a_decay=0
-train old model.limiter=false model.theta_init=uniform model.theta_limit=false 'model.sigma=[3.0,0.1]' model.a_decay=0
-python scripts/ablation_table.py "ksom, all choices=$out/all" "limiter off=$out/no_limiter" \
-  "theta_init uniform=$out/theta_uniform" "theta_limit off=$out/no_theta_limit" \
-  "final sigma 0.1 (Table III)=$out/sigma01" "sigma 2.0 -> 0.5=$out/sigma2_05" "a_decay 0=$out/no_decay" "old config=$out/old"
-# the standard SOM gives one answer per criterion: medians and per-seed means of LA
+train() { name=$1; shift; python -m vmc_torch.train model=ksom n_seeds=20 eval.n_test=5000 compile=false \
+  log.progress=false log.figures=false log.tensorboard=false hydra.run.dir=$out/$name "$@"; }
+train defaults
+train before model.explore=0 model.a_decay=0.1 model.train_margin=0
+train decay model.train_margin=0 model.a_decay=0.1
+train no_margin model.train_margin=0
+train margin003 model.train_margin=0.03
+train margin006 model.train_margin=0.06
+train margin015 model.train_margin=0.15
+train margin03 model.train_margin=0.3
+train margin045 model.train_margin=0.45
+train explore002 model.train_margin=0 model.explore=0.02
+train explore0035 model.train_margin=0 model.explore=0.035
+train explore007 model.train_margin=0 model.explore=0.07
+train explore01 model.train_margin=0 model.explore=0.1
+train theta_limit model.train_margin=0 model.theta_limit=true
+train eta_a model.train_margin=0 'model.eta_a=[0.9,0.3]'
+train eta_t model.train_margin=0 'model.eta_t=[0.5,0.2]'
+train sigma05 model.train_margin=0 'model.sigma=[3.0,0.5]'
+train sigma2 model.train_margin=0 'model.sigma=[2.0,1.0]'
+train sigma4 model.train_margin=0 'model.sigma=[4.0,1.0]'
+train a_init0 model.train_margin=0 model.a_init_scale=0
+train no_limiter model.train_margin=0 model.limiter=false
+train old model.limiter=false model.theta_init=uniform model.explore=0 model.train_margin=0 'model.sigma=[3.0,0.1]'
+# the standard SOM gives one answer per criterion: LA's means, medians and seeds
 python - "$out" <<'PY'
 import json, sys
 from pathlib import Path
-print("\n| variant | mean mm (fine 1) | median mm (fine 1) | mean mm (fine 5) | median mm (fine 5) | per-seed means (fine 1) | limit violations |")
-print("|---|---|---|---|---|---|---|")
-for name in ("all", "no_limiter", "theta_uniform", "no_theta_limit", "sigma01", "sigma2_05", "no_decay", "old"):
+print("| variant (20 seeds) | mean mm (fine 1) | median (fine 1) | mean (fine 5) | median (fine 5) "
+      "| seeds 0-3 mean (fine 1) | seeds above 60 mm | limit violations |")
+print("|---|---|---|---|---|---|---|---|")
+for name in ("defaults", "before", "decay", "no_margin", "margin003", "margin006", "margin015", "margin03", "margin045",
+             "explore002", "explore0035", "explore007", "explore01", "theta_limit", "eta_a", "eta_t", "sigma05", "sigma2",
+             "sigma4", "a_init0", "no_limiter", "old"):
     la = json.loads((Path(sys.argv[1]) / name / "results.json").read_text())["tasks"]["isolated"]["la"]
-    m, md = la["cartesian_mm_by_step"], la["cartesian_mm_median_by_step"]
-    seeds = ", ".join(f"{v:.0f}" for v in la["cartesian_mm"]["per_seed"])
-    print(f"| {name} | {m[1]:.2f} | {md[1]:.2f} | {m[5]:.2f} | {md[5]:.2f} | {seeds} | {la['limit_violations']:.4f} |")
+    m, md, seeds = la["cartesian_mm_by_step"], la["cartesian_mm_median_by_step"], la["cartesian_mm"]["per_seed"]
+    print(f"| {name} | {m[1]:.2f} | {md[1]:.2f} | {m[5]:.2f} | {md[5]:.2f} | {sum(seeds[:4]) / 4:.1f} "
+          f"| {sum(v > 60 for v in seeds)} | {100 * la['limit_violations']:.1f} % |")
 PY

@@ -80,10 +80,12 @@ class NpPlant:
         return v.numpy().copy()
 
 
-def ksom_reference(w, theta, A, u_train, sides, sched, t_max, plant: NpPlant, theta_limit=True, a_decay=0.0):
+def ksom_reference(w, theta, A, u_train, sides, sched, t_max, plant: NpPlant, theta_limit=True, a_decay=0.0,
+                   explore=None, margin=0.0):
     """§3, Eqs. (6)-(16), one sample and one neuron at a time; all updates from the old parameters.
     theta_limit: Eq. (14) followed by a hard limiter, theta_gamma clipped to [-1, 1]; a_decay:
-    Eq. (15) with weight decay, A_gamma -= eta_a (h_gamma / s) a_decay A_gamma."""
+    Eq. (15) with weight decay, A_gamma -= eta_a (h_gamma / s) a_decay A_gamma; explore [N, 6]:
+    added to each step's fine move (Eq. 8); margin: both moves clipped to [-(1 - margin), 1 - margin] first."""
     w, theta, A = w.copy(), theta.copy(), A.copy()
     coords = _coords(sides)
     L = w.shape[0]
@@ -99,9 +101,10 @@ def ksom_reference(w, theta, A, u_train, sides, sched, t_max, plant: NpPlant, th
             theta0 += h[g] * (theta[g] + A[g] @ (u - w[g]))  # Eq. (7)
             A_bar += h[g] * A[g]
         theta0, A_bar = theta0 / s, A_bar / s
-        theta0 = plant.command(theta0)
+        inner = (lambda th: np.clip(th, margin - 1, 1 - margin)) if margin > 0 else (lambda th: th)
+        theta0 = plant.command(inner(theta0))
         v0 = plant.observe(theta0)
-        theta1 = plant.command(theta0 + A_bar @ (u - v0))  # Eq. (8)
+        theta1 = plant.command(inner(theta0 + A_bar @ (u - v0) + (0.0 if explore is None else explore[t])))  # Eq. (8)
         v1 = plant.observe(theta1)
         dv = v1 - v0  # Eq. (9)
         dth = theta1 - theta0  # Eq. (10)
@@ -184,28 +187,37 @@ def _maxdiff(a, b):
 
 
 # ------------------------------------------------------------------------------------ 1. KSOM
-@pytest.mark.parametrize("limiter,theta_init,theta_limit,a_decay", [
-    (True, "centre", True, 0.1), (False, "centre", True, 0.0), (True, "uniform", False, 0.0), (False, "uniform", False, 0.3)])
-def test_ksom_matches_per_neuron_reference(plant, data40, limiter, theta_init, theta_limit, a_decay):
+@pytest.mark.parametrize("limiter,theta_init,theta_limit,a_decay,explore,margin", [
+    (True, "centre", True, 0.1, 0.0, 0.0), (False, "centre", True, 0.0, 0.0, 0.0),
+    (True, "uniform", False, 0.0, 0.0, 0.0), (False, "uniform", False, 0.3, 0.0, 0.0),
+    (True, "centre", False, 0.0, 0.2, 0.0), (True, "uniform", False, 0.0, 0.2, 0.3)])
+def test_ksom_matches_per_neuron_reference(plant, data40, limiter, theta_init, theta_limit, a_decay, explore, margin):
     u, th = data40
     N = u.shape[1]
     sides = (2, 2, 2)
     learner = KSOM(1, N, lattice=list(sides), **SCHED, a_init_scale=0.5, dtype=F64, theta_init=theta_init,
-                   theta_limit=theta_limit, a_decay=a_decay)
+                   theta_limit=theta_limit, a_decay=a_decay, explore=explore, train_margin=margin)
     learner.init_state([torch.Generator().manual_seed(7)])
     init = {k: _np(v[0]).copy() for k, v in learner.state.items()}
     up = UnitPlant(plant, limiter=limiter)
-    learner.fit(u, th, up)
+    streams = learner.draw_streams(N, torch.Generator().manual_seed(3))  # {"explore": [N, 6]}
+    assert streams["explore"].std() == pytest.approx(explore, rel=0.3, abs=1e-12)
+    learner.fit(u, th, up, streams={k: v.unsqueeze(0) for k, v in streams.items()})
     ref_plant = NpPlant(up)
     w, theta, A = ksom_reference(init["w"], init["theta"], init["A"], _np(u[0]), sides, SCHED, N, ref_plant,
-                                 theta_limit=theta_limit, a_decay=a_decay)
+                                 theta_limit=theta_limit, a_decay=a_decay, explore=_np(streams["explore"]),
+                                 margin=margin)
     assert _maxdiff(_np(learner.state["w"][0]), w) <= TOL
     assert _maxdiff(_np(learner.state["theta"][0]), theta) <= TOL
     assert _maxdiff(_np(learner.state["A"][0]), A) <= TOL
     # the run actually learnt something (not a trivially equal no-op)
     assert _maxdiff(theta, init["theta"]) > 1e-3 and _maxdiff(A, init["A"]) > 1e-3
-    if limiter:
+    if limiter and margin == 0:  # (inside the margin the plant's limiter has nothing left to cut)
         assert ref_plant.n_clamped > 0, "the limiter never acted: the limiter case is not exercised"
+    if margin > 0:  # the training margin acted: without it the same run learns another theta
+        _, theta_m0, _ = ksom_reference(init["w"], init["theta"], init["A"], _np(u[0]), sides, SCHED, N, NpPlant(up),
+                                        theta_limit=theta_limit, a_decay=a_decay, explore=_np(streams["explore"]))
+        assert _maxdiff(theta, theta_m0) > 1e-3
 
 
 def test_ksom_window_matches_full_neighbourhood(plant, data40):
@@ -225,7 +237,8 @@ def test_ksom_window_matches_full_neighbourhood(plant, data40):
     assert sizes[0] == 64 and sizes[-1] == 1 and any(1 < n < 64 for n in sizes), sizes
     for s in range(2):
         w, theta, A = ksom_reference(init["w"][s], init["theta"][s], init["A"][s], _np(u[0]), sides, sched, N, NpPlant(up),
-                                     theta_limit=learner.theta_limit, a_decay=learner.a_decay)
+                                     theta_limit=learner.theta_limit, a_decay=learner.a_decay,
+                                     margin=learner.train_margin)
         assert _maxdiff(_np(learner.state["w"][s]), w) <= TOL
         assert _maxdiff(_np(learner.state["theta"][s]), theta) <= TOL
         assert _maxdiff(_np(learner.state["A"][s]), A) <= TOL
@@ -238,13 +251,19 @@ def test_ksom_theta_starts_at_range_centre():
     b = KSOM(2, 10, lattice=[3, 3, 3], **SCHED, theta_init="uniform", dtype=F64)
     for lr in (a, b):
         lr.init_state([torch.Generator().manual_seed(3), torch.Generator().manual_seed(4)])
-    assert a.theta_init == "centre" and not a.theta_limit and a.limiter and a.a_decay == 0.1
+    assert a.theta_init == "centre" and not a.theta_limit and a.limiter and a.a_decay == 0.0
+    assert a.explore == 0.05 and a.train_margin == 0.1
     assert torch.equal(a.state["theta"], torch.zeros(2, 27, 6, dtype=F64))
     assert torch.equal(a.state["w"], b.state["w"]) and torch.equal(a.state["A"], b.state["A"])
     assert float(b.state["theta"].abs().max()) <= 1 and float(b.state["theta"].std()) > 0.4  # U(-1, 1): std 0.577
     assert float(a.state["A"].abs().max()) <= 0.1 and float(a.state["w"].abs().max()) <= 1
     with pytest.raises(ConfigError, match="model.theta_init 'middle' not supported. Available: centre, uniform"):
         KSOM(1, 10, theta_init="middle")
+    with pytest.raises(ConfigError, match=r"model.explore must be a finite value >= 0 \(normalised joint std\), "
+                                          r"got -0.1"):
+        KSOM(1, 10, explore=-0.1)
+    with pytest.raises(ConfigError, match=r"model.train_margin must be in \[0, 1\) \(normalised joint units\), got 1.0"):
+        KSOM(1, 10, train_margin=1.0)
 
 
 def test_ksom_theta_limit_keeps_theta_inside(plant, data40):
@@ -254,7 +273,7 @@ def test_ksom_theta_limit_keeps_theta_inside(plant, data40):
     out = {}
     for theta_limit in (True, False):
         lr = KSOM(1, u.shape[1], lattice=[2, 2, 2], **SCHED, a_init_scale=2.0, theta_limit=theta_limit, a_decay=0.0,
-                  dtype=F64)
+                  train_margin=0.0, dtype=F64)
         lr.init_state([torch.Generator().manual_seed(7)])
         lr.fit(u, th, UnitPlant(plant, limiter=False))
         out[theta_limit] = lr.state["theta"]

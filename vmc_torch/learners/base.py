@@ -412,6 +412,25 @@ class Learner:
 EPS_DV2 = 1e-12  # Eqs. (12), (26) guard: no Jacobian step from a move that was not seen to move
 
 
+class Explores:
+    """A learner whose training fine moves add a Gaussian joint perturbation of std `explore`
+    (an option, normalised joint units; 0: none), drawn per seed before training so that batched
+    seeds equal separate runs.  It excites the image directions (and the arm's self-motion) the
+    secant update of A would otherwise never see; test-time reaches add nothing."""
+
+    explore: float
+
+    def draw_streams(self, n: int, generator: torch.Generator) -> Dict[str, torch.Tensor]:
+        """{"explore": [n, 6]}: the perturbation of each training step's fine move (normalised)."""
+        return {"explore": self.explore * torch.randn((n, self.n_joints), generator=generator,
+                                                      device=self.device, dtype=self.dtype)}
+
+
+def check_explore(explore: float) -> None:
+    if not (math.isfinite(explore) and explore >= 0):
+        raise ConfigError(f"model.explore must be a finite value >= 0 (normalised joint std), got {explore}")
+
+
 def secant_gain(dv: torch.Tensor) -> torch.Tensor:
     """1 / ||dv||^2, and 0 where ||dv||^2 <= EPS_DV2 (the normalised step of Eqs. (12), (26)): [...]."""
     dv2 = dv.square().sum(-1)

@@ -14,7 +14,7 @@ import torch
 
 from ..criteria import Criterion
 from ..errors import ConfigError
-from .base import TEST_TIME, Learner, SOMOptions, UnitPlant, per_seed, secant_gain, uniform
+from .base import TEST_TIME, Explores, Learner, SOMOptions, UnitPlant, check_explore, per_seed, secant_gain, uniform
 from .reach import Broyden
 
 
@@ -40,31 +40,43 @@ class KSOMOptions(SOMOptions):
     # (Eq. 12 never corrects A's null-space part) to |theta| >> 1 (723 mm)
     limiter: bool = True
     theta_init: str = "centre"  # Eqs. (5), (7): initial theta_gamma at the range centre | uniform U(-1, 1)
-    # Eq. (14) followed by clamping theta_gamma to the joint limits (off: with the decay below, the
-    # clamp costs accuracy, 4 seeds: 50.1 -> 31.7 mm mean when off; the commands are limited anyway)
+    # Eq. (14) followed by clamping theta_gamma to the joint limits (off: the clamp costs accuracy;
+    # 20 seeds, explored, margin 0: 37.8 -> 76.5 mm mean when on; the commands are limited anyway)
     theta_limit: bool = False
-    # Eq. (15) with weight decay (regularised least squares): Eq. (12) corrects A only along the
-    # move just seen, so the part of A that moves the joints without moving the hand (the arm's
-    # self-motion, from the random initial A) is never corrected; a decay shrinks it (0: off;
-    # 4 seeds x 50,000: 0 -> 88.6 mm mean / 50.4 median, 0.01 -> 57.5 / 18.8, 0.1 -> 49.1 / 25.4,
-    # 0.3 -> 170.5 / 84.8 after one fine step)
-    a_decay: float = 0.1
+    # Eq. (15) with weight decay (regularised least squares), A_gamma -= eta_a (h_gamma / s) a_decay
+    # A_gamma: the older cure for A's self-motion part; with exploration it only shrinks A (20 seeds,
+    # explore 0.05, margin 0: a_decay 0 -> 37.8 mm mean, 0.1 -> 58.7)
+    a_decay: float = 0.0
     # Eq. (12) during a reach's fine moves (§5.3: "the parameters are updated even during the
     # testing phase"): each reach moves its own A_bar of Eq. (8) by Eq. (12)'s secant step at
     # eta_a's final value from every fine move; the network is not changed.  Off: over 20 seeds
     # the median after 10 fine steps goes 9.39 -> 0.00 mm but the mean after 5 / 20 goes
     # 115.2 / 142.0 -> 121.2 / 185.2 (reaches that run away run away faster; README, Baselines)
     fine_secant: bool = field(default=False, metadata=TEST_TIME)
+    # Eq. (8) in training with a Gaussian joint perturbation (std, normalised), as sc's Eq. (24):
+    # Eq. (12) learns A only along the moves it sees, so without it the part of A that moves the
+    # joints without moving the hand (from the random initial A) is never corrected and theta_gamma
+    # drifts along the self-motion (README, Baselines; 20 seeds, margin 0: explore 0 -> 0.05, 116.4
+    # -> 37.8 mm mean and 33.5 -> 5.9 median; 0.02 / 0.035 / 0.07 / 0.1: 176.4 / 74.7 / 110.2 / 103.1 mean)
+    explore: float = 0.05
+    # §3's hard limiter, set inside the joint range in training: both training moves are clamped to
+    # +-(1 - train_margin), so the answers' overshoot past the pile of limited commands stays inside
+    # the real limits (20 seeds: outputs outside 25.1 % at 0, 10.0 % at 0.1, 3.1 % at 0.3, median
+    # 5.9 / 4.8 / 7.0 mm); test-time commands are limited at +-1; limiter=false: no clamp at all
+    train_margin: float = 0.1
 
     def check(self) -> None:
         super().check()
         if not (math.isfinite(self.a_decay) and 0 <= self.a_decay < 1):
             raise ConfigError(f"model.a_decay must be in [0, 1), got {self.a_decay}")
+        check_explore(self.explore)
+        if not (math.isfinite(self.train_margin) and 0 <= self.train_margin < 1):
+            raise ConfigError(f"model.train_margin must be in [0, 1) (normalised joint units), got {self.train_margin}")
         if self.theta_init not in THETA_INITS:
             raise ConfigError(f"model.theta_init {self.theta_init!r} not supported. Available: {', '.join(THETA_INITS)}")
 
 
-class KSOM(Learner):
+class KSOM(Explores, Learner):
     """State: w [S, L, 4], theta [S, L, 6], A [S, L, 6, 4] (normalised units)."""
 
     name = "ksom"
@@ -140,7 +152,8 @@ class KSOM(Learner):
                         (coeff * change).reshape(-1, *flat.shape[1:]))
 
     def step(self, t, u_t, theta_t, plant: UnitPlant, **streams) -> Dict[str, torch.Tensor]:
-        """One sample per seed: u_t [S, 4] (theta_t is not used: the SOM learns from its own moves).
+        """One sample per seed: u_t [S, 4] (theta_t is not used: the SOM learns from its own moves);
+        streams["explore"] [S, 6], if given, is added to the fine move (Eq. 8).
         Only the neurons of the current window (all of them early on) are read and updated."""
         lr = self.schedules.values(t)
         mu = self.winner(u_t.unsqueeze(1))[:, 0]  # Eq. (6), [S]
@@ -155,9 +168,12 @@ class KSOM(Learner):
         b, A_bar = self.blend(h.unsqueeze(1), w, theta, A)
         b, A_bar = b[:, 0], A_bar[:, 0]  # [S, 6], [S, 6, 4]
         mv = lambda M, v: (M @ v.unsqueeze(-1)).squeeze(-1)
-        theta0, _ = plant.command(b + mv(A_bar, u_t))  # Eq. (7), coarse
+        explore = streams.get("explore", 0.0)  # [S, 6]: this step's perturbation of the fine move
+        bound = 1.0 - self.train_margin  # the training limiter, inside the range (none with limiter=false)
+        inner = (lambda th: th.clamp(-bound, bound)) if plant.limiter and self.train_margin > 0 else (lambda th: th)
+        theta0, _ = plant.command(inner(b + mv(A_bar, u_t)))  # Eq. (7), coarse
         v0, _ = plant.observe(theta0)
-        theta1, _ = plant.command(theta0 + mv(A_bar, u_t - v0))  # Eq. (8), fine
+        theta1, _ = plant.command(inner(theta0 + mv(A_bar, u_t - v0) + explore))  # Eq. (8), fine, explored
         v1, x1 = plant.observe(theta1)
         dv = v1 - v0  # Eq. (9)
         dtheta_out = theta1 - theta0  # Eq. (10)

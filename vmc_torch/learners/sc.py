@@ -51,7 +51,7 @@ import torch
 from ..criteria import Candidates, choose
 from ..errors import ConfigError
 from ..linalg import solve_spd_right, written_out
-from .base import TEST_TIME, UnitPlant, broyden_update
+from .base import TEST_TIME, Explores, UnitPlant, broyden_update, check_explore
 from .reach import (Backtrack, Broyden, LandingJacobian, LimitAware, Probe, Restarts, StallWatch, free_step,
                     step_into_limits)
 from .sc_paper import SubclusterOptions, SubclusterSOM, _mv
@@ -173,8 +173,7 @@ class SCOptions(SubclusterOptions):
                               f"{self.branch_anchor}")
         if self.fine_jacobian and self.jacobian != "rls":
             raise ConfigError("model.fine_jacobian needs model.jacobian=rls")
-        if not self.explore >= 0:
-            raise ConfigError(f"model.explore must be >= 0 (normalised joint std), got {self.explore}")
+        check_explore(self.explore)
         if self.min_moves < 0 or self.backtracks < 0:
             raise ConfigError(f"model.min_moves and model.backtracks must be >= 0, got {self.min_moves}, {self.backtracks}")
         if self.max_cond_ratio < 0 or (0 < self.max_cond_ratio < 1):
@@ -196,7 +195,7 @@ class SCOptions(SubclusterOptions):
             raise ConfigError(f"model.probe must be >= 0 and model.probe_step in (0, 0.5], got {self.probe}, {self.probe_step}")
 
 
-class RedundantSOM(SubclusterSOM):
+class RedundantSOM(Explores, SubclusterSOM):
     """State adds v [S, L, C, 4] (image anchors), R [S, L, C, F, F], Q [S, L, C, 6, F] (RLS
     statistics over F features: 4, or 14 with quadratic) and pairs [S, L, C] (displacement pairs
     each A^j has learnt from); quadratic adds M [S, L, C, 6, 14], the model theta = theta^j +
@@ -286,11 +285,6 @@ class RedundantSOM(SubclusterSOM):
             self.state["R"][:, :, old:] = self._ridge_eye(1, 1, 1, n=self.n_features)
             if self.fine_jacobian:
                 self.state["Rf"][:, :, old:] = self._ridge_eye(1, 1, 1)
-
-    def draw_streams(self, n: int, generator: torch.Generator) -> Dict[str, torch.Tensor]:
-        """The exploration perturbations of the training fine moves, [n, 6] (normalised)."""
-        return {"explore": self.explore * torch.randn((n, self.n_joints), generator=generator,
-                                                      device=self.device, dtype=self.dtype)}
 
     # ------------------------------------------------------------------ training hooks
     def new_subclusters(self, bank, new, mu, beta, N, u_t, theta_t, pack) -> None:
