@@ -81,11 +81,12 @@ class NpPlant:
 
 
 def ksom_reference(w, theta, A, u_train, sides, sched, t_max, plant: NpPlant, theta_limit=True, a_decay=0.0,
-                   explore=None, margin=0.0):
+                   explore=None, margin=0.0, own_error=False):
     """§3, Eqs. (6)-(16), one sample and one neuron at a time; all updates from the old parameters.
     theta_limit: Eq. (14) followed by a hard limiter, theta_gamma clipped to [-1, 1]; a_decay:
     Eq. (15) with weight decay, A_gamma -= eta_a (h_gamma / s) a_decay A_gamma; explore [N, 6]:
-    added to each step's fine move (Eq. 8); margin: both moves clipped to [-(1 - margin), 1 - margin] first."""
+    added to each step's fine move (Eq. 8); margin: both moves clipped to [-(1 - margin), 1 - margin] first;
+    own_error: Eqs. (11)-(12) with neuron g's own prediction in the brackets, weighted by h_g (not h_g / s)."""
     w, theta, A = w.copy(), theta.copy(), A.copy()
     coords = _coords(sides)
     L = w.shape[0]
@@ -117,8 +118,12 @@ def ksom_reference(w, theta, A, u_train, sides, sched, t_max, plant: NpPlant, th
         dv2 = float(dv @ dv)
         new_w, new_theta, new_A = w.copy(), theta.copy(), A.copy()
         for g in range(L):
-            d_theta = h[g] / s * (theta0 - inner11)  # Eq. (11)
-            d_A = h[g] / (s * dv2) * np.outer(dth - inner12, dv) if dv2 > 1e-12 else np.zeros((6, 4))  # (12)
+            if own_error:
+                d_theta = h[g] * (theta0 - theta[g] - A[g] @ (v0 - w[g]))
+                d_A = h[g] / dv2 * np.outer(dth - A[g] @ dv, dv) if dv2 > 1e-12 else np.zeros((6, 4))
+            else:
+                d_theta = h[g] / s * (theta0 - inner11)  # Eq. (11)
+                d_A = h[g] / (s * dv2) * np.outer(dth - inner12, dv) if dv2 > 1e-12 else np.zeros((6, 4))  # (12)
             new_w[g] = w[g] + eta_w * h[g] * (u - w[g])  # Eq. (13)
             new_theta[g] = theta[g] + eta_t * d_theta  # Eq. (14)
             if theta_limit:
@@ -187,16 +192,18 @@ def _maxdiff(a, b):
 
 
 # ------------------------------------------------------------------------------------ 1. KSOM
-@pytest.mark.parametrize("limiter,theta_init,theta_limit,a_decay,explore,margin", [
-    (True, "centre", True, 0.1, 0.0, 0.0), (False, "centre", True, 0.0, 0.0, 0.0),
-    (True, "uniform", False, 0.0, 0.0, 0.0), (False, "uniform", False, 0.3, 0.0, 0.0),
-    (True, "centre", False, 0.0, 0.2, 0.0), (True, "uniform", False, 0.0, 0.2, 0.3)])
-def test_ksom_matches_per_neuron_reference(plant, data40, limiter, theta_init, theta_limit, a_decay, explore, margin):
+@pytest.mark.parametrize("limiter,theta_init,theta_limit,a_decay,explore,margin,own_error", [
+    (True, "centre", True, 0.1, 0.0, 0.0, False), (False, "centre", True, 0.0, 0.0, 0.0, False),
+    (True, "uniform", False, 0.0, 0.0, 0.0, False), (False, "uniform", False, 0.3, 0.0, 0.0, False),
+    (True, "centre", False, 0.0, 0.2, 0.0, False), (True, "uniform", False, 0.0, 0.2, 0.3, False),
+    (True, "centre", True, 0.0, 0.2, 0.1, True), (False, "uniform", False, 0.1, 0.0, 0.0, True)])
+def test_ksom_matches_per_neuron_reference(plant, data40, limiter, theta_init, theta_limit, a_decay, explore, margin,
+                                           own_error):
     u, th = data40
     N = u.shape[1]
     sides = (2, 2, 2)
     learner = KSOM(1, N, lattice=list(sides), **SCHED, a_init_scale=0.5, dtype=F64, theta_init=theta_init,
-                   theta_limit=theta_limit, a_decay=a_decay, explore=explore, train_margin=margin)
+                   theta_limit=theta_limit, a_decay=a_decay, explore=explore, train_margin=margin, own_error=own_error)
     learner.init_state([torch.Generator().manual_seed(7)])
     init = {k: _np(v[0]).copy() for k, v in learner.state.items()}
     up = UnitPlant(plant, limiter=limiter)
@@ -206,7 +213,7 @@ def test_ksom_matches_per_neuron_reference(plant, data40, limiter, theta_init, t
     ref_plant = NpPlant(up)
     w, theta, A = ksom_reference(init["w"], init["theta"], init["A"], _np(u[0]), sides, SCHED, N, ref_plant,
                                  theta_limit=theta_limit, a_decay=a_decay, explore=_np(streams["explore"]),
-                                 margin=margin)
+                                 margin=margin, own_error=own_error)
     assert _maxdiff(_np(learner.state["w"][0]), w) <= TOL
     assert _maxdiff(_np(learner.state["theta"][0]), theta) <= TOL
     assert _maxdiff(_np(learner.state["A"][0]), A) <= TOL
@@ -218,15 +225,21 @@ def test_ksom_matches_per_neuron_reference(plant, data40, limiter, theta_init, t
         _, theta_m0, _ = ksom_reference(init["w"], init["theta"], init["A"], _np(u[0]), sides, SCHED, N, NpPlant(up),
                                         theta_limit=theta_limit, a_decay=a_decay, explore=_np(streams["explore"]))
         assert _maxdiff(theta, theta_m0) > 1e-3
+    if own_error:  # the own-error brackets differ from Eqs. (11)-(12)'s blended ones on this run
+        _, theta_b, A_b = ksom_reference(init["w"], init["theta"], init["A"], _np(u[0]), sides, SCHED, N, NpPlant(up),
+                                         theta_limit=theta_limit, a_decay=a_decay, explore=_np(streams["explore"]),
+                                         margin=margin)
+        assert _maxdiff(theta, theta_b) > 1e-3 and _maxdiff(A, A_b) > 1e-3
 
 
-def test_ksom_window_matches_full_neighbourhood(plant, data40):
+@pytest.mark.parametrize("own_error", [False, True])
+def test_ksom_window_matches_full_neighbourhood(plant, data40, own_error):
     """Late in training a step reads and updates only the neurons the winner reaches with
     h >= H_MIN (the window); the result equals the per-neuron reference over the whole lattice."""
     u, th = data40
     N, sides = u.shape[1], (4, 4, 4)
     sched = dict(SCHED, sigma=[0.6, 0.05])
-    learner = KSOM(2, N, lattice=list(sides), **sched, a_init_scale=0.5, dtype=F64)
+    learner = KSOM(2, N, lattice=list(sides), **sched, a_init_scale=0.5, dtype=F64, own_error=own_error)
     learner.init_state([torch.Generator().manual_seed(7), torch.Generator().manual_seed(8)])
     init = {k: _np(v).copy() for k, v in learner.state.items()}
     up = UnitPlant(plant, limiter=True)
@@ -238,7 +251,7 @@ def test_ksom_window_matches_full_neighbourhood(plant, data40):
     for s in range(2):
         w, theta, A = ksom_reference(init["w"][s], init["theta"][s], init["A"][s], _np(u[0]), sides, sched, N, NpPlant(up),
                                      theta_limit=learner.theta_limit, a_decay=learner.a_decay,
-                                     margin=learner.train_margin)
+                                     margin=learner.train_margin, own_error=own_error)
         assert _maxdiff(_np(learner.state["w"][s]), w) <= TOL
         assert _maxdiff(_np(learner.state["theta"][s]), theta) <= TOL
         assert _maxdiff(_np(learner.state["A"][s]), A) <= TOL
@@ -252,7 +265,7 @@ def test_ksom_theta_starts_at_range_centre():
     for lr in (a, b):
         lr.init_state([torch.Generator().manual_seed(3), torch.Generator().manual_seed(4)])
     assert a.theta_init == "centre" and not a.theta_limit and a.limiter and a.a_decay == 0.0
-    assert a.explore == 0.05 and a.train_margin == 0.1
+    assert a.explore == 0.05 and a.train_margin == 0.1 and not a.own_error
     assert torch.equal(a.state["theta"], torch.zeros(2, 27, 6, dtype=F64))
     assert torch.equal(a.state["w"], b.state["w"]) and torch.equal(a.state["A"], b.state["A"])
     assert float(b.state["theta"].abs().max()) <= 1 and float(b.state["theta"].std()) > 0.4  # U(-1, 1): std 0.577
@@ -293,6 +306,21 @@ def test_lattice_window_counts():
     h = torch.exp(-d2 / (2 * 0.2 ** 2)) * inside[1]
     full = lat.neighbourhood(torch.tensor(171), 0.2)
     assert torch.allclose(full[index[1]], h, rtol=0, atol=1e-7) and abs(full.sum() - h.sum()) < 1e-15
+
+
+def test_lattice_neighbour_jumps_hand_worked():
+    """A 2 x 3 x 2 lattice has 6 + 8 + 6 = 20 neighbour pairs; values equal to 2 * the lattice
+    coordinates jump by exactly 2 on each; lifting one corner neuron by 5 along a new axis makes its
+    3 pairs jump by sqrt(2^2 + 5^2) and leaves the other 17 at 2."""
+    lat = Lattice((2, 3, 2), dtype=torch.float64)
+    values = torch.cat([2 * lat.coords, torch.zeros(lat.size, 1, dtype=torch.float64)], dim=-1)  # [12, 4]
+    jumps = lat.neighbour_jumps(values)
+    assert jumps.shape == (20,) and torch.allclose(jumps, torch.full_like(jumps, 2.0))
+    folded = values.clone()
+    folded[0, 3] = 5.0  # neuron (0, 0, 0): neighbours (1,0,0), (0,1,0), (0,0,1)
+    batch = lat.neighbour_jumps(torch.stack([values, folded]))  # [2 seeds, 20]
+    assert torch.equal(batch[0], jumps)
+    assert int((batch[1] > 2.5).sum()) == 3 and torch.allclose(batch[1].max(), torch.tensor(math.sqrt(29.0), dtype=torch.float64))
 
 
 def test_ksom_limiter_changes_result(plant, data40):

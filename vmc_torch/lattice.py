@@ -64,6 +64,14 @@ class Lattice:
         index = (at[..., 0] * side[1] + at[..., 1]) * side[2] + at[..., 2]
         return torch.where(inside, index, winner.unsqueeze(-1)), inside, offsets.square().sum(-1).to(self.coords)
 
+    def neighbour_jumps(self, values: torch.Tensor) -> torch.Tensor:
+        """||values[l] - values[l']|| [..., P] over the P lattice-neighbour pairs (l, l' one step
+        apart along an axis) for per-neuron values [..., L, D]: how far apart neighbours' w or
+        theta sit, so a map folded across redundant branches shows as a few large jumps."""
+        grid = values.reshape(*values.shape[:-2], *self.sides, values.shape[-1])
+        first = values.dim() - 2  # the lattice axes of grid are first, first + 1, first + 2
+        return torch.cat([grid.diff(dim=first + a).norm(dim=-1).flatten(first) for a in range(3)], dim=-1)
+
 
 # ---------------------------------------------------------------------------------------- schedules
 def exponential(init: float, final: float, t, t_max: float):

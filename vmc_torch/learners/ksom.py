@@ -64,6 +64,12 @@ class KSOMOptions(SOMOptions):
     # the real limits (20 seeds: outputs outside 25.1 % at 0, 10.0 % at 0.1, 3.1 % at 0.3, median
     # 5.9 / 4.8 / 7.0 mm); test-time commands are limited at +-1; limiter=false: no clamp at all
     train_margin: float = 0.1
+    # Eqs. (11)-(12) with each neuron's own prediction error in the brackets (local linear maps)
+    # instead of the neighbourhood's blended one, so neighbours are pulled towards one answer and a
+    # theta map folded across redundant branches closes; needs theta_limit (without it whole maps
+    # drift past the limits: 3 of 20 seeds at 840 mm). 40 seeds, with theta_limit: mean 19.3 mm
+    # against 59.6, folded seeds 10 -> 0 (README, Baselines)
+    own_error: bool = False
 
     def check(self) -> None:
         super().check()
@@ -178,17 +184,25 @@ class KSOM(Explores, Learner):
         dv = v1 - v0  # Eq. (9)
         dtheta_out = theta1 - theta0  # Eq. (10)
         hs = (h / h.sum(-1, keepdim=True)).unsqueeze(-1)  # h_gamma / s, [S, L or W, 1]
-        # Eq. (11): Delta theta_gamma = (h_gamma / s) e_theta, the bracket e_theta [S, 6] being the
-        # same vector for every gamma
-        e_theta = theta0 - (b + mv(A_bar, v0))
-        # Eq. (12): Delta A_gamma = (h_gamma / s) e_A dv^T / ||dv||^2, guarded where ||dv||^2 is tiny
-        gain = secant_gain(dv)  # [S]
-        e_A = dtheta_out - mv(A_bar, dv)  # [S, 6]
-        outer = (e_A.unsqueeze(-1) * dv.unsqueeze(-2)).unsqueeze(1)  # [S, 1, 6, 4]
+        gain = secant_gain(dv)  # [S], 1 / ||dv||^2 guarded where ||dv||^2 is tiny
+        if self.own_error:
+            # Eqs. (11)-(12), each neuron's own error: Delta theta_gamma = h_gamma (theta_0 -
+            # theta_gamma - A_gamma (v_0 - w_gamma)), Delta A_gamma = h_gamma (dtheta - A_gamma dv)
+            # dv^T / ||dv||^2 (brackets [S, W, 6]; local linear maps, each fitted to this sample)
+            e_theta = theta0.unsqueeze(1) - theta - (A @ (v0.unsqueeze(1) - w).unsqueeze(-1)).squeeze(-1)
+            e_A = dtheta_out.unsqueeze(1) - (A @ dv.view(-1, 1, 4, 1)).squeeze(-1)
+            weight = h.unsqueeze(-1)  # h_gamma, [S, L or W, 1]
+        else:
+            # Eq. (11): Delta theta_gamma = (h_gamma / s) e_theta; Eq. (12): Delta A_gamma =
+            # (h_gamma / s) e_A dv^T / ||dv||^2; the brackets [S, 1, 6] are the same for every gamma
+            e_theta = (theta0 - (b + mv(A_bar, v0))).unsqueeze(1)
+            e_A = (dtheta_out - mv(A_bar, dv)).unsqueeze(1)
+            weight = hs
+        outer = e_A.unsqueeze(-1) * dv.view(-1, 1, 1, 4)  # [S, 1 or W, 6, 4]
         # Eqs. (13)-(15), all from the parameters before this step (one fused op per tensor)
         self._add("w", index, lr["eta_w"] * h.unsqueeze(-1), u_t.unsqueeze(1) - w)
-        self._add("theta", index, lr["eta_t"] * hs, e_theta.unsqueeze(1))
-        self._add("A", index, (lr["eta_a"] * hs * gain.view(-1, 1, 1)).unsqueeze(-1), outer)
+        self._add("theta", index, lr["eta_t"] * weight, e_theta)
+        self._add("A", index, (lr["eta_a"] * weight * gain.view(-1, 1, 1)).unsqueeze(-1), outer)
         if self.a_decay > 0:  # Eq. (15) regularised: A_gamma -= eta_a (h_gamma / s) a_decay A_gamma (old A)
             self._add("A", index, (-self.a_decay * lr["eta_a"] * hs).unsqueeze(-1), A)
         if self.theta_limit:
