@@ -28,7 +28,8 @@ def rows(run_dir: Path, step: int):
         if model == "ksom" and crit != "la":
             continue  # one answer per target: the criteria coincide
         k = min(step, len(rep["cartesian_mm_by_step"]) - 1)
-        paper = PAPER.get(("ksom", None) if model == "ksom" else ("sc", crit))
+        # the paper's rows: its standard SOM, and its SC scheme for sc and sc_paper (none for ibvs)
+        paper = PAPER.get(("ksom", None) if model == "ksom" else ("sc", crit) if model.startswith("sc") else None)
         mm = rep["cartesian_mm"] if k == rep.get("report_step", 1) else None
         yield {
             "scheme": "Standard SOM (ksom)" if model == "ksom" else f"{model} + {crit.upper()}",
