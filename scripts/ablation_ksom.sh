@@ -2,11 +2,11 @@
 # Ablation of model=ksom (the standard SOM of §3): the defaults (conf/model/ksom.yaml,
 # vmc_torch/learners/ksom.py), the defaults before the explored fine move, the training margin's
 # sweep, then one change each from the defaults without the margin (no_margin), the own-error
-# brackets of Eqs. (11)-(12) on the defaults, and the old config. 20 seeds (the standard SOM is
-# chaotic: four seeds decide little, README Baselines), 50,000 training samples, 5,000 test
-# targets, 5 fine steps, eager (compile=false: the compiled step rounds differently on each CPU,
-# and the standard SOM turns a rounding into another network).
-#   bash scripts/ablation_ksom.sh [OUT_DIR]      (about 77 minutes on a 2-core CPU)
+# brackets of Eqs. (11)-(12) on the defaults (and with the self-motion pull), and the old
+# config. 20 seeds (the standard SOM is chaotic: four seeds decide little, README Baselines),
+# 50,000 training samples, 5,000 test targets, 5 fine steps, eager (compile=false: the compiled
+# step rounds differently on each CPU, and the standard SOM turns a rounding into another network).
+#   bash scripts/ablation_ksom.sh [OUT_DIR]      (about 80 minutes on a 2-core CPU)
 set -euo pipefail
 out=${1:-outputs/ablation_ksom}
 train() { name=$1; shift; python -m vmc_torch.train model=ksom n_seeds=20 eval.n_test=5000 compile=false \
@@ -34,6 +34,7 @@ train a_init0 model.train_margin=0 model.a_init_scale=0
 train no_limiter model.train_margin=0 model.limiter=false
 train own_error model.own_error=true model.theta_limit=true
 train own_error_alone model.own_error=true
+train self_motion_pull model.own_error=true model.theta_limit=true model.self_motion_pull=0.1
 train old model.limiter=false model.theta_init=uniform model.explore=0 model.train_margin=0 'model.sigma=[3.0,0.1]'
 # the standard SOM gives one answer per criterion: LA's means, medians and seeds
 python - "$out" <<'PY'
@@ -44,7 +45,7 @@ print("| variant (20 seeds) | mean mm (fine 1) | median (fine 1) | mean (fine 5)
 print("|---|---|---|---|---|---|---|---|")
 for name in ("defaults", "before", "decay", "no_margin", "margin003", "margin006", "margin015", "margin03", "margin045",
              "explore002", "explore0035", "explore007", "explore01", "theta_limit", "eta_a", "eta_t", "sigma05", "sigma2",
-             "sigma4", "a_init0", "no_limiter", "own_error", "own_error_alone", "old"):
+             "sigma4", "a_init0", "no_limiter", "own_error", "own_error_alone", "self_motion_pull", "old"):
     la = json.loads((Path(sys.argv[1]) / name / "results.json").read_text())["tasks"]["isolated"]["la"]
     m, md, seeds = la["cartesian_mm_by_step"], la["cartesian_mm_median_by_step"], la["cartesian_mm"]["per_seed"]
     print(f"| {name} | {m[1]:.2f} | {md[1]:.2f} | {m[5]:.2f} | {md[5]:.2f} | {sum(seeds[:4]) / 4:.1f} "

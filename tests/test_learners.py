@@ -12,6 +12,7 @@ from vmc_torch.criteria import Candidates, choose, condition_number
 from vmc_torch.lattice import Lattice
 from vmc_torch.errors import ConfigError
 from vmc_torch.learners import KSOM, SubclusterSOM, UnitPlant, build_learner
+from vmc_torch.learners.ksom import self_motion
 from vmc_torch.plant import Plant
 from vmc_torch.pipeline import draw_streams, make_training_data, seed_generators
 
@@ -81,12 +82,13 @@ class NpPlant:
 
 
 def ksom_reference(w, theta, A, u_train, sides, sched, t_max, plant: NpPlant, theta_limit=True, a_decay=0.0,
-                   explore=None, margin=0.0, own_error=False):
+                   explore=None, margin=0.0, own_error=False, pull=0.0):
     """§3, Eqs. (6)-(16), one sample and one neuron at a time; all updates from the old parameters.
     theta_limit: Eq. (14) followed by a hard limiter, theta_gamma clipped to [-1, 1]; a_decay:
     Eq. (15) with weight decay, A_gamma -= eta_a (h_gamma / s) a_decay A_gamma; explore [N, 6]:
     added to each step's fine move (Eq. 8); margin: both moves clipped to [-(1 - margin), 1 - margin] first;
-    own_error: Eqs. (11)-(12) with neuron g's own prediction in the brackets, weighted by h_g (not h_g / s)."""
+    own_error: Eqs. (11)-(12) with neuron g's own prediction in the brackets, weighted by h_g (not h_g / s);
+    pull: that bracket minus pull * (theta_g - A_g (A_g^T A_g + 1e-4 I)^-1 A_g^T theta_g)."""
     w, theta, A = w.copy(), theta.copy(), A.copy()
     coords = _coords(sides)
     L = w.shape[0]
@@ -119,7 +121,9 @@ def ksom_reference(w, theta, A, u_train, sides, sched, t_max, plant: NpPlant, th
         new_w, new_theta, new_A = w.copy(), theta.copy(), A.copy()
         for g in range(L):
             if own_error:
-                d_theta = h[g] * (theta0 - theta[g] - A[g] @ (v0 - w[g]))
+                d_theta = h[g] * (theta0 - theta[g] - A[g] @ (v0 - w[g])
+                                  - pull * (theta[g] - A[g] @ np.linalg.solve(A[g].T @ A[g] + 1e-4 * np.eye(4),
+                                                                             A[g].T @ theta[g])))
                 d_A = h[g] / dv2 * np.outer(dth - A[g] @ dv, dv) if dv2 > 1e-12 else np.zeros((6, 4))
             else:
                 d_theta = h[g] / s * (theta0 - inner11)  # Eq. (11)
@@ -192,18 +196,20 @@ def _maxdiff(a, b):
 
 
 # ------------------------------------------------------------------------------------ 1. KSOM
-@pytest.mark.parametrize("limiter,theta_init,theta_limit,a_decay,explore,margin,own_error", [
-    (True, "centre", True, 0.1, 0.0, 0.0, False), (False, "centre", True, 0.0, 0.0, 0.0, False),
-    (True, "uniform", False, 0.0, 0.0, 0.0, False), (False, "uniform", False, 0.3, 0.0, 0.0, False),
-    (True, "centre", False, 0.0, 0.2, 0.0, False), (True, "uniform", False, 0.0, 0.2, 0.3, False),
-    (True, "centre", True, 0.0, 0.2, 0.1, True), (False, "uniform", False, 0.1, 0.0, 0.0, True)])
+@pytest.mark.parametrize("limiter,theta_init,theta_limit,a_decay,explore,margin,own_error,pull", [
+    (True, "centre", True, 0.1, 0.0, 0.0, False, 0.0), (False, "centre", True, 0.0, 0.0, 0.0, False, 0.0),
+    (True, "uniform", False, 0.0, 0.0, 0.0, False, 0.0), (False, "uniform", False, 0.3, 0.0, 0.0, False, 0.0),
+    (True, "centre", False, 0.0, 0.2, 0.0, False, 0.0), (True, "uniform", False, 0.0, 0.2, 0.3, False, 0.0),
+    (True, "centre", True, 0.0, 0.2, 0.1, True, 0.0), (False, "uniform", False, 0.1, 0.0, 0.0, True, 0.0),
+    (True, "centre", True, 0.0, 0.2, 0.1, True, 0.3), (False, "uniform", False, 0.0, 0.0, 0.0, True, 0.3)])
 def test_ksom_matches_per_neuron_reference(plant, data40, limiter, theta_init, theta_limit, a_decay, explore, margin,
-                                           own_error):
+                                           own_error, pull):
     u, th = data40
     N = u.shape[1]
     sides = (2, 2, 2)
     learner = KSOM(1, N, lattice=list(sides), **SCHED, a_init_scale=0.5, dtype=F64, theta_init=theta_init,
-                   theta_limit=theta_limit, a_decay=a_decay, explore=explore, train_margin=margin, own_error=own_error)
+                   theta_limit=theta_limit, a_decay=a_decay, explore=explore, train_margin=margin, own_error=own_error,
+                   self_motion_pull=pull)
     learner.init_state([torch.Generator().manual_seed(7)])
     init = {k: _np(v[0]).copy() for k, v in learner.state.items()}
     up = UnitPlant(plant, limiter=limiter)
@@ -213,7 +219,7 @@ def test_ksom_matches_per_neuron_reference(plant, data40, limiter, theta_init, t
     ref_plant = NpPlant(up)
     w, theta, A = ksom_reference(init["w"], init["theta"], init["A"], _np(u[0]), sides, SCHED, N, ref_plant,
                                  theta_limit=theta_limit, a_decay=a_decay, explore=_np(streams["explore"]),
-                                 margin=margin, own_error=own_error)
+                                 margin=margin, own_error=own_error, pull=pull)
     assert _maxdiff(_np(learner.state["w"][0]), w) <= TOL
     assert _maxdiff(_np(learner.state["theta"][0]), theta) <= TOL
     assert _maxdiff(_np(learner.state["A"][0]), A) <= TOL
@@ -225,11 +231,34 @@ def test_ksom_matches_per_neuron_reference(plant, data40, limiter, theta_init, t
         _, theta_m0, _ = ksom_reference(init["w"], init["theta"], init["A"], _np(u[0]), sides, SCHED, N, NpPlant(up),
                                         theta_limit=theta_limit, a_decay=a_decay, explore=_np(streams["explore"]))
         assert _maxdiff(theta, theta_m0) > 1e-3
-    if own_error:  # the own-error brackets differ from Eqs. (11)-(12)'s blended ones on this run
+    if pull:  # the pull acted: without it the same run learns another theta
+        _, theta_p0, _ = ksom_reference(init["w"], init["theta"], init["A"], _np(u[0]), sides, SCHED, N, NpPlant(up),
+                                        theta_limit=theta_limit, a_decay=a_decay, explore=_np(streams["explore"]),
+                                        margin=margin, own_error=own_error)
+        assert _maxdiff(theta, theta_p0) > 1e-3
+    if own_error and not pull:  # the own-error brackets differ from Eqs. (11)-(12)'s blended ones on this run
         _, theta_b, A_b = ksom_reference(init["w"], init["theta"], init["A"], _np(u[0]), sides, SCHED, N, NpPlant(up),
                                          theta_limit=theta_limit, a_decay=a_decay, explore=_np(streams["explore"]),
                                          margin=margin)
         assert _maxdiff(theta, theta_b) > 1e-3 and _maxdiff(A, A_b) > 1e-3
+
+
+def test_self_motion_projection_hand_worked():
+    """A with orthonormal columns e1..e4 of R^6: (I - A A^+) theta keeps theta's last two entries
+    and zeroes the first four, up to the ridge's 1e-4 / (1 + 1e-4) of them; batched over leading dims."""
+    A = torch.zeros(2, 6, 4, dtype=F64)
+    A[:, :4, :4] = torch.eye(4, dtype=F64)
+    A[1] *= 3.0  # scaled columns: the same subspace, the ridge's share 1e-4 / (9 + 1e-4)
+    theta = torch.tensor([1.0, -2.0, 3.0, 0.5, 0.7, -0.9], dtype=F64).expand(2, 6)
+    out = self_motion(A, theta)
+    for i, scale2 in enumerate((1.0, 9.0)):
+        expected = theta[i].clone()
+        expected[:4] *= 1e-4 / (scale2 + 1e-4)
+        assert torch.allclose(out[i], expected, rtol=0, atol=1e-12)
+    with pytest.raises(ConfigError, match=r"model.self_motion_pull=0.1 needs model.own_error=true"):
+        KSOM(1, 10, self_motion_pull=0.1)
+    with pytest.raises(ConfigError, match=r"model.self_motion_pull must be a finite value >= 0, got -1.0"):
+        KSOM(1, 10, own_error=True, self_motion_pull=-1.0)
 
 
 @pytest.mark.parametrize("own_error", [False, True])

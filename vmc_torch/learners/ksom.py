@@ -70,16 +70,40 @@ class KSOMOptions(SOMOptions):
     # drift past the limits: 3 of 20 seeds at 840 mm). 40 seeds, with theta_limit: mean 19.3 mm
     # against 59.6, folded seeds 10 -> 0 (README, Baselines)
     own_error: bool = False
+    # with own_error, Eq. (11)'s bracket minus k (I - A_gamma A_gamma^+) theta_gamma: each theta_gamma
+    # drawn towards the range centre along the arm's self-motion (the joint moves A_gamma's image
+    # moves leave out; gradient projection, Liegeois 1977), so a map keeps to the branch inside the
+    # limits; not in §3 (README, Baselines; 3 x 20 seeds, k 0.1: 1.8-4.6 % outside against 10.9-22.2 %
+    # with the defaults, median 7-8 mm against 5-8, one seed in 60 at 404 mm)
+    self_motion_pull: float = 0.0
 
     def check(self) -> None:
         super().check()
         if not (math.isfinite(self.a_decay) and 0 <= self.a_decay < 1):
             raise ConfigError(f"model.a_decay must be in [0, 1), got {self.a_decay}")
         check_explore(self.explore)
+        if not (math.isfinite(self.self_motion_pull) and self.self_motion_pull >= 0):
+            raise ConfigError(f"model.self_motion_pull must be a finite value >= 0, got {self.self_motion_pull}")
+        if self.self_motion_pull > 0 and not self.own_error:
+            raise ConfigError(f"model.self_motion_pull={self.self_motion_pull} needs model.own_error=true "
+                              "(it pulls each neuron's own theta)")
         if not (math.isfinite(self.train_margin) and 0 <= self.train_margin < 1):
             raise ConfigError(f"model.train_margin must be in [0, 1) (normalised joint units), got {self.train_margin}")
         if self.theta_init not in THETA_INITS:
             raise ConfigError(f"model.theta_init {self.theta_init!r} not supported. Available: {', '.join(THETA_INITS)}")
+
+
+SELF_MOTION_RIDGE = 1e-4  # (A^T A + ridge I): a neuron whose A has collapsed keeps a finite projection
+
+
+def self_motion(A: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+    """(I - A A^+) theta [..., 6] for A [..., 6, 4], A^+ = (A^T A + ridge I)^-1 A^T: the part of
+    theta that the image moves A maps cannot reach (the self-motion when A = J^+). solve_ex: no
+    host-side check, so the step stays one graph."""
+    At = A.transpose(-1, -2)
+    eye = torch.eye(A.shape[-1], dtype=A.dtype, device=A.device)
+    coeff, _ = torch.linalg.solve_ex(At @ A + SELF_MOTION_RIDGE * eye, At @ theta.unsqueeze(-1))
+    return theta - (A @ coeff).squeeze(-1)
 
 
 class KSOM(Explores, Learner):
@@ -192,6 +216,8 @@ class KSOM(Explores, Learner):
             e_theta = theta0.unsqueeze(1) - theta - (A @ (v0.unsqueeze(1) - w).unsqueeze(-1)).squeeze(-1)
             e_A = dtheta_out.unsqueeze(1) - (A @ dv.view(-1, 1, 4, 1)).squeeze(-1)
             weight = h.unsqueeze(-1)  # h_gamma, [S, L or W, 1]
+            if self.self_motion_pull > 0:
+                e_theta = e_theta - self.self_motion_pull * self_motion(A, theta)
         else:
             # Eq. (11): Delta theta_gamma = (h_gamma / s) e_theta; Eq. (12): Delta A_gamma =
             # (h_gamma / s) e_A dv^T / ||dv||^2; the brackets [S, 1, 6] are the same for every gamma
