@@ -14,6 +14,7 @@ import torch
 
 from ..criteria import Criterion
 from ..errors import ConfigError
+from ..linalg import solve_spd_right
 from .base import TEST_TIME, Explores, Learner, SOMOptions, UnitPlant, check_explore, per_seed, secant_gain, uniform
 from .reach import Broyden
 
@@ -73,8 +74,8 @@ class KSOMOptions(SOMOptions):
     # with own_error, Eq. (11)'s bracket minus k (I - A_gamma A_gamma^+) theta_gamma: each theta_gamma
     # drawn towards the range centre along the arm's self-motion (the joint moves A_gamma's image
     # moves leave out; gradient projection, Liegeois 1977), so a map keeps to the branch inside the
-    # limits; not in §3 (README, Baselines; 3 x 20 seeds, k 0.1: 1.8-4.6 % outside against 10.9-22.2 %
-    # with the defaults, median 7-8 mm against 5-8, one seed in 60 at 404 mm)
+    # limits; not in §3 (README, Baselines; 3 x 20 seeds, k 0.1: 1.4-2.9 % outside against 10.9-22.2 %
+    # with the defaults, median 7-9 mm against 5-8, no seed in 60 above 60 mm)
     self_motion_pull: float = 0.0
 
     def check(self) -> None:
@@ -98,12 +99,11 @@ SELF_MOTION_RIDGE = 1e-4  # (A^T A + ridge I): a neuron whose A has collapsed ke
 
 def self_motion(A: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
     """(I - A A^+) theta [..., 6] for A [..., 6, 4], A^+ = (A^T A + ridge I)^-1 A^T: the part of
-    theta that the image moves A maps cannot reach (the self-motion when A = J^+). solve_ex: no
-    host-side check, so the step stays one graph."""
-    At = A.transpose(-1, -2)
+    theta that the image moves A maps cannot reach (the self-motion when A = J^+). The 4 x 4 solve
+    is the step's shared SPD solve (no host-side check; written out when compiled)."""
     eye = torch.eye(A.shape[-1], dtype=A.dtype, device=A.device)
-    coeff, _ = torch.linalg.solve_ex(At @ A + SELF_MOTION_RIDGE * eye, At @ theta.unsqueeze(-1))
-    return theta - (A @ coeff).squeeze(-1)
+    coeff = solve_spd_right(A.transpose(-1, -2) @ A + SELF_MOTION_RIDGE * eye, theta.unsqueeze(-2) @ A)  # [..., 1, 4]
+    return theta - (coeff @ A.transpose(-1, -2)).squeeze(-2)
 
 
 class KSOM(Explores, Learner):
