@@ -35,6 +35,7 @@ train no_limiter model.train_margin=0 model.limiter=false
 train own_error model.own_error=true model.theta_limit=true
 train own_error_alone model.own_error=true
 train self_motion_pull model.own_error=true model.theta_limit=true model.self_motion_pull=0.1
+train pull_margin02 model.own_error=true model.theta_limit=true model.self_motion_pull=0.1 model.train_margin=0.2
 train old model.limiter=false model.theta_init=uniform model.explore=0 model.train_margin=0 'model.sigma=[3.0,0.1]'
 # the standard SOM gives one answer per criterion: LA's means, medians and seeds
 python - "$out" <<'PY'
@@ -45,7 +46,8 @@ print("| variant (20 seeds) | mean mm (fine 1) | median (fine 1) | mean (fine 5)
 print("|---|---|---|---|---|---|---|---|")
 for name in ("defaults", "before", "decay", "no_margin", "margin003", "margin006", "margin015", "margin03", "margin045",
              "explore002", "explore0035", "explore007", "explore01", "theta_limit", "eta_a", "eta_t", "sigma05", "sigma2",
-             "sigma4", "a_init0", "no_limiter", "own_error", "own_error_alone", "self_motion_pull", "old"):
+             "sigma4", "a_init0", "no_limiter", "own_error", "own_error_alone", "self_motion_pull",
+             "pull_margin02", "old"):
     la = json.loads((Path(sys.argv[1]) / name / "results.json").read_text())["tasks"]["isolated"]["la"]
     m, md, seeds = la["cartesian_mm_by_step"], la["cartesian_mm_median_by_step"], la["cartesian_mm"]["per_seed"]
     print(f"| {name} | {m[1]:.2f} | {md[1]:.2f} | {m[5]:.2f} | {md[5]:.2f} | {sum(seeds[:4]) / 4:.1f} "
