@@ -4,6 +4,7 @@ D-H table."""
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -14,11 +15,21 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
+# what the build reads; copied, because setuptools builds in the source tree's build/, and two
+# xdist workers building from the checkout at once collide there ("No such file or directory")
+BUILD_INPUTS = ("pyproject.toml", "setup.py", "README.md", "vmc_torch", "conf", "urdf")
+
+
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory):
-    out = tmp_path_factory.mktemp("wheel")
+    src, out = tmp_path_factory.mktemp("src"), tmp_path_factory.mktemp("wheel")
+    for name in BUILD_INPUTS:
+        if (ROOT / name).is_dir():
+            shutil.copytree(ROOT / name, src / name, ignore=shutil.ignore_patterns("__pycache__"))
+        else:
+            shutil.copy2(ROOT / name, src / name)
     proc = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
-                           "-w", str(out), str(ROOT)], capture_output=True, text=True, timeout=300)
+                           "-w", str(out), str(src)], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     (path,) = out.glob("vmc_torch-*.whl")
     return path
