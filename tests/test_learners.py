@@ -216,10 +216,15 @@ def test_ksom_matches_per_neuron_reference(plant, data40, limiter, theta_init, t
     streams = learner.draw_streams(N, torch.Generator().manual_seed(3))  # {"explore": [N, 6]}
     assert streams["explore"].std() == pytest.approx(explore, rel=0.3, abs=1e-12)
     learner.fit(u, th, up, streams={k: v.unsqueeze(0) for k, v in streams.items()})
+    options = dict(theta_limit=theta_limit, a_decay=a_decay, explore=_np(streams["explore"]), margin=margin,
+                   own_error=own_error, pull=pull)
+
+    def reference(ref_plant=None, **change):  # the per-neuron run of this case, with options changed
+        return ksom_reference(init["w"], init["theta"], init["A"], _np(u[0]), sides, SCHED, N,
+                              ref_plant or NpPlant(up), **{**options, **change})
+
     ref_plant = NpPlant(up)
-    w, theta, A = ksom_reference(init["w"], init["theta"], init["A"], _np(u[0]), sides, SCHED, N, ref_plant,
-                                 theta_limit=theta_limit, a_decay=a_decay, explore=_np(streams["explore"]),
-                                 margin=margin, own_error=own_error, pull=pull)
+    w, theta, A = reference(ref_plant)
     assert _maxdiff(_np(learner.state["w"][0]), w) <= TOL
     assert _maxdiff(_np(learner.state["theta"][0]), theta) <= TOL
     assert _maxdiff(_np(learner.state["A"][0]), A) <= TOL
@@ -227,19 +232,14 @@ def test_ksom_matches_per_neuron_reference(plant, data40, limiter, theta_init, t
     assert _maxdiff(theta, init["theta"]) > 1e-3 and _maxdiff(A, init["A"]) > 1e-3
     if limiter and margin == 0:  # (inside the margin the plant's limiter has nothing left to cut)
         assert ref_plant.n_clamped > 0, "the limiter never acted: the limiter case is not exercised"
-    if margin > 0:  # the training margin acted: without it the same run learns another theta
-        _, theta_m0, _ = ksom_reference(init["w"], init["theta"], init["A"], _np(u[0]), sides, SCHED, N, NpPlant(up),
-                                        theta_limit=theta_limit, a_decay=a_decay, explore=_np(streams["explore"]))
+    if margin > 0:  # the training margin acted: without it (and §3's brackets) the same run learns another theta
+        _, theta_m0, _ = reference(margin=0.0, own_error=False, pull=0.0)
         assert _maxdiff(theta, theta_m0) > 1e-3
     if pull:  # the pull acted: without it the same run learns another theta
-        _, theta_p0, _ = ksom_reference(init["w"], init["theta"], init["A"], _np(u[0]), sides, SCHED, N, NpPlant(up),
-                                        theta_limit=theta_limit, a_decay=a_decay, explore=_np(streams["explore"]),
-                                        margin=margin, own_error=own_error)
+        _, theta_p0, _ = reference(pull=0.0)
         assert _maxdiff(theta, theta_p0) > 1e-3
     if own_error and not pull:  # the own-error brackets differ from Eqs. (11)-(12)'s blended ones on this run
-        _, theta_b, A_b = ksom_reference(init["w"], init["theta"], init["A"], _np(u[0]), sides, SCHED, N, NpPlant(up),
-                                         theta_limit=theta_limit, a_decay=a_decay, explore=_np(streams["explore"]),
-                                         margin=margin)
+        _, theta_b, A_b = reference(own_error=False)
         assert _maxdiff(theta, theta_b) > 1e-3 and _maxdiff(A, A_b) > 1e-3
 
 

@@ -213,8 +213,8 @@ class KSOM(Explores, Learner):
             # Eqs. (11)-(12), each neuron's own error: Delta theta_gamma = h_gamma (theta_0 -
             # theta_gamma - A_gamma (v_0 - w_gamma)), Delta A_gamma = h_gamma (dtheta - A_gamma dv)
             # dv^T / ||dv||^2 (brackets [S, W, 6]; local linear maps, each fitted to this sample)
-            e_theta = theta0.unsqueeze(1) - theta - (A @ (v0.unsqueeze(1) - w).unsqueeze(-1)).squeeze(-1)
-            e_A = dtheta_out.unsqueeze(1) - (A @ dv.view(-1, 1, 4, 1)).squeeze(-1)
+            e_theta = theta0.unsqueeze(1) - theta - mv(A, v0.unsqueeze(1) - w)
+            e_A = dtheta_out.unsqueeze(1) - mv(A, dv.unsqueeze(1))
             weight = h.unsqueeze(-1)  # h_gamma, [S, L or W, 1]
             if self.self_motion_pull > 0:
                 e_theta = e_theta - self.self_motion_pull * self_motion(A, theta)
