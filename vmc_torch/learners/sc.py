@@ -50,7 +50,7 @@ import torch
 
 from ..criteria import Candidates, choose
 from ..errors import ConfigError
-from ..linalg import solve_spd_right, written_out
+from ..linalg import UNROLL_MIN_BATCH, solve_spd_right, written_out
 from .base import TEST_TIME, Explores, UnitPlant, broyden_update, check_explore
 from .reach import (Backtrack, Broyden, LandingJacobian, LimitAware, Probe, Restarts, StallWatch, free_step,
                     step_into_limits)
@@ -311,12 +311,27 @@ class RedundantSOM(Explores, SubclusterSOM):
         if not self.anchor:
             return 0.0
         moved = live & (h_sub > 1e-9)
-        v, _ = plant.observe(bank["theta"])
-        v = torch.where(moved.unsqueeze(-1), v, bank["v"])
+        rows = pack.row(beta)  # [S]: each seed's row of Eq. (21)'s beta
+        n_rows = moved.shape[0]
+        if self.sigma_sub > ONE_MOVED_SIGMA or n_rows < UNROLL_MIN_BATCH:
+            v, _ = plant.observe(bank["theta"])
+            v = torch.where(moved.unsqueeze(-1), v, bank["v"])
+        else:  # only beta can move (ONE_MOVED_SIGMA): look at those S centres, not at every row
+            v = bank["v"].index_put((rows,), torch.where(moved[rows].unsqueeze(-1), self._observe_rows(
+                plant, bank["theta"], rows), bank["v"][rows]))
         if self.quadratic:  # the model is around the anchor: re-centre it where the anchor moved
-            self._recentre(bank, v - bank["v"], pack.row(beta))
+            self._recentre(bank, v - bank["v"], rows)
         bank["v"] = v
         return pack.seed_sum(moved.to(self.dtype))
+
+    @staticmethod
+    def _observe_rows(plant: UnitPlant, theta: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        """plant.observe of theta [P, 6] at rows [S] -> u [S, 4], over at least UNROLL_MIN_BATCH
+        configurations (rows repeated): the compiled plant then takes the written-out form it
+        takes over all P >= UNROLL_MIN_BATCH rows, and each u has the same bits as there."""
+        extra = max(0, UNROLL_MIN_BATCH - rows.shape[0])
+        padded = torch.cat([rows, rows[:1].expand(extra)]) if extra else rows
+        return plant.observe(theta[padded])[0][:rows.shape[0]]
 
     def _recentre(self, bank, delta, rows) -> None:
         """shift_quadratic on the rows whose anchor moved by delta [P, 4] (0 elsewhere). With
