@@ -156,6 +156,28 @@ def test_compiled_symmetric_products_are_the_definition():
         torch._dynamo.reset()
 
 
+def test_compiled_projection_and_quadratic_derivative_call_no_gemm(plant64):
+    """Compiled, the rig's x @ M + T and sc's dphi/dd (d @ E^T) are written out (each was an extern
+    GEMM call in every step) and give the eager numbers: the projection to rounding (in float32
+    this CPU's addmm gave the same bits), dphi exactly (each sum has at most one nonzero term)."""
+    from vmc_torch.learners.sc import QUAD_SCALE, quad_dphi, quad_index
+
+    torch._dynamo.reset()
+    g = torch.Generator().manual_seed(2)
+    x = 0.2 * torch.randn(40, 3, generator=g, dtype=torch.float64) + torch.tensor([0.4, 0.0, 0.3], dtype=torch.float64)
+    ops, got = _graph_ops(plant64.view.camera_points, x)
+    assert not [op for op in ops if "mm" in op or "matmul" in op], "the compiled projection still calls a GEMM"
+    torch.testing.assert_close(got, plant64.view.camera_points(x), rtol=0, atol=1e-15)
+    torch._dynamo.reset()
+    E = quad_index(dtype=torch.float64)
+    d = torch.randn(10, 4, generator=g, dtype=torch.float64)
+    ops, got = _graph_ops(lambda v: quad_dphi(E, v), d)
+    assert not [op for op in ops if "mm" in op or "matmul" in op], "the compiled dphi still calls a GEMM"
+    assert torch.equal(got, quad_dphi(E, d))
+    assert torch.equal(got[:, 1, 0], d[:, 1] / QUAD_SCALE)  # phi_(0,1) = d_0 d_1: d/dd_0 = d_1, by hand
+    torch._dynamo.reset()
+
+
 @pytest.mark.parametrize("name", ("sc_paper", "sc"))
 def test_step_with_the_written_out_forms_matches_eager(plant64, name):
     """2 seeds x a 16-slot window reach UNROLL_MIN_BATCH: the compiled step runs the plant's FK by

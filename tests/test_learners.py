@@ -420,6 +420,19 @@ def test_subcluster_growth_keeps_data(plant, data_pairs):
     torch.testing.assert_close(small.state["A0"], big.state["A0"], rtol=0, atol=0)
 
 
+def test_slot_pack_rows_by_hand():
+    """SlotPack.build: widths [3, 1, 2] (counts [2, 0, 1]) in 8 rows: seed 0 rows 0-2, seed 1 row
+    3, seed 2 rows 4-5; the 2 pad rows hold the fewest-count seed's (1) empty slot count + 1 = 1."""
+    from vmc_torch.learners.sc_paper import SlotPack
+
+    count = torch.tensor([2, 0, 1])
+    pack = SlotPack.build(count + 1, count, 8)
+    assert pack.offset.tolist() == [0, 3, 4]
+    assert pack.seed.tolist() == [0, 0, 0, 1, 2, 2, 1, 1]
+    assert pack.slot.tolist() == [0, 1, 2, 0, 0, 1, 1, 1]
+    assert pack.row(torch.tensor([1, 0, 1])).tolist() == [1, 3, 5]
+
+
 @pytest.mark.parametrize("name", ["sc_paper", "sc"])
 def test_step_packed_to_the_next_winners_slots_changes_nothing(plant, name, monkeypatch):
     """On a CPU each step works only on the slots its winners can use, packed one row each: the

@@ -483,6 +483,10 @@ class FrozenRig:
         """[..., 3] world m -> [..., 2, 3] in each camera's frame."""
         check_last_dim(x, 3, "x")
         M, T = (self.M, self.T) if x.dtype == self.M.dtype else (self.M.to(x), self.T.to(x))
+        if torch.compiler.is_compiling():  # the products written out: inductor fuses them (x @ M + T
+            # was an extern addmm, ~4 % of a compiled 10-seed sc step); this order gave addmm's bits
+            x_m = x[..., 0:1] * M[0] + x[..., 1:2] * M[1] + x[..., 2:3] * M[2]
+            return (x_m + T).unflatten(-1, (2, 3))
         return (x @ M + T).unflatten(-1, (2, 3))
 
     def project(self, x: torch.Tensor) -> torch.Tensor:

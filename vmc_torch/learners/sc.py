@@ -96,7 +96,11 @@ def quad_features(E: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
 
 
 def quad_dphi(E: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
-    """dphi/dd / QUAD_SCALE at d [..., 4] -> [..., 10, 4] (E_pkm d_m, E symmetric in k, m)."""
+    """dphi/dd / QUAD_SCALE at d [..., 4] -> [..., 10, 4] (E_pkm d_m, E symmetric in k, m).
+    Compiled, the sums themselves (each has at most one nonzero term, so the same numbers; the
+    matmul was an extern call per step)."""
+    if torch.compiler.is_compiling():
+        return (E * d[..., None, None, :]).sum(-1) / QUAD_SCALE
     return (d @ E.flatten(0, 1).T).unflatten(-1, (10, 4)) / QUAD_SCALE
 
 

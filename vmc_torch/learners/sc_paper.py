@@ -80,7 +80,10 @@ class SlotPack:
     @classmethod
     def build(cls, width: torch.Tensor, count: torch.Tensor, rows: int) -> "SlotPack":
         """width [S] rows per seed (sum <= rows), count [S] the winners' counts -> the pack of `rows` rows."""
-        end = width.cumsum(0)
+        # the running sum as a masked sum: cumsum is an extern call on a CPU (~1 % of a compiled
+        # 10-seed sc step), this a fused loop (integers: the same numbers)
+        i = torch.arange(width.shape[0], device=width.device)
+        end = (width * (i <= i.unsqueeze(-1))).sum(-1)  # [S]: end[s] = sum_{j <= s} width[j]
         offset = end - width
         r = torch.arange(rows, device=width.device)
         seed = (r.unsqueeze(-1) >= end).sum(-1)  # [P]: the seed whose rows hold r; S past the last
