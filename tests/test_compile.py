@@ -106,6 +106,11 @@ def _graph_ops(fn, *args):
     return ops, out
 
 
+def _gemm_ops(ops):
+    """The GEMM calls among a graph's ops (`_graph_ops`)."""
+    return [op for op in ops if "mm" in op or "matmul" in op]
+
+
 def test_compiled_forward_kinematics_is_the_eager_one(plant64):
     """Robot.position compiled (for UNROLL_MIN_BATCH configurations or more: joint by joint, the
     batch innermost) gives the eager fused FK's positions to float64 rounding, over the joint range."""
@@ -114,7 +119,7 @@ def test_compiled_forward_kinematics_is_the_eager_one(plant64):
     lo, hi = plant64.robot.lower, plant64.robot.upper
     theta = lo + (hi - lo) * torch.rand(300, plant64.n_joints, generator=g, dtype=torch.float64)
     ops, got = _graph_ops(plant64.position, theta.view(3, 100, -1))
-    assert not [op for op in ops if "mm" in op or "matmul" in op], "the compiled FK still calls a GEMM"
+    assert not _gemm_ops(ops), "the compiled FK still calls a GEMM"
     torch.testing.assert_close(got.view(300, 3), plant64.position(theta), rtol=0, atol=1e-15)
 
 
@@ -166,13 +171,13 @@ def test_compiled_projection_and_quadratic_derivative_call_no_gemm(plant64):
     g = torch.Generator().manual_seed(2)
     x = 0.2 * torch.randn(40, 3, generator=g, dtype=torch.float64) + torch.tensor([0.4, 0.0, 0.3], dtype=torch.float64)
     ops, got = _graph_ops(plant64.view.camera_points, x)
-    assert not [op for op in ops if "mm" in op or "matmul" in op], "the compiled projection still calls a GEMM"
+    assert not _gemm_ops(ops), "the compiled projection still calls a GEMM"
     torch.testing.assert_close(got, plant64.view.camera_points(x), rtol=0, atol=1e-15)
     torch._dynamo.reset()
     E = quad_index(dtype=torch.float64)
     d = torch.randn(10, 4, generator=g, dtype=torch.float64)
     ops, got = _graph_ops(lambda v: quad_dphi(E, v), d)
-    assert not [op for op in ops if "mm" in op or "matmul" in op], "the compiled dphi still calls a GEMM"
+    assert not _gemm_ops(ops), "the compiled dphi still calls a GEMM"
     assert torch.equal(got, quad_dphi(E, d))
     assert torch.equal(got[:, 1, 0], d[:, 1] / QUAD_SCALE)  # phi_(0,1) = d_0 d_1: d/dd_0 = d_1, by hand
     torch._dynamo.reset()

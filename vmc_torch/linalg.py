@@ -22,6 +22,11 @@ UNROLL_MIN_BATCH = 32
 SPD_PIVOT_FLOOR = 1e-30
 
 
+def mat_vec(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """M [..., m, n] times v [..., n] -> [..., m] (batched over the leading axes)."""
+    return (M @ v.unsqueeze(-1)).squeeze(-1)
+
+
 def written_out(batch: int) -> bool:
     """Whether an op over `batch` small items takes its written-out form (this module's solve, the
     plant's forward kinematics by joint, sc's quadratic features): under torch.compile and for at

@@ -46,6 +46,7 @@ import torch
 
 from .criteria import Candidates, Criterion, choose, condition_number, get_criterion
 from .errors import ConfigError
+from .linalg import mat_vec
 from .learners.base import ReachResult, secant_gain
 from .learners.reach import free_step, position_pinv, probe_jacobian, step_into_limits
 from .metrics import concat_targets, criterion_report, reach_errors
@@ -129,10 +130,6 @@ def criterion_name(c: Criterion) -> str:
 # ---------------------------------------------------------------------------------------------
 # the network's answer in the arm's own branch
 # ---------------------------------------------------------------------------------------------
-def _mv(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    return (M @ v.unsqueeze(-1)).squeeze(-1)
-
-
 def branch_candidates(learner, u: torch.Tensor):
     """Every coarse output of the winner for u [B, T, 4] (unit), linearised as the learner does
     (sc: around each sub-cluster's image anchor v^j, kept inside the limits; sc_paper: around
@@ -147,7 +144,7 @@ def branch_candidates(learner, u: torch.Tensor):
         anchor = learner.gather_neuron("v", mu)  # [B, T, C, 4]
     else:
         anchor = learner.gather_neuron("w", mu).unsqueeze(-2)
-    offset = learner.limit_scaled(th, _mv(A, u.unsqueeze(-2) - anchor))
+    offset = learner.limit_scaled(th, mat_vec(A, u.unsqueeze(-2) - anchor))
     return th + offset, A, learner.trained_only(mask, mu), mu
 
 
@@ -164,7 +161,7 @@ def broyden_forward(J: torch.Tensor, dtheta: torch.Tensor, dv: torch.Tensor, sof
     small to measure."""
     d2 = dtheta.square().sum(-1)
     g = secant_gain(dtheta) * (d2 / (d2 + soft ** 2) if soft > 0 else 1.0)
-    err = g.unsqueeze(-1) * (dv - _mv(J, dtheta))
+    err = g.unsqueeze(-1) * (dv - mat_vec(J, dtheta))
     return J + err.unsqueeze(-1) * dtheta.unsqueeze(-2)
 
 
@@ -250,13 +247,13 @@ def _newton_step(J: torch.Tensor, theta: torch.Tensor, du: torch.Tensor, margin:
     (joint-limit weighted least norm, after Chan & Dubey 1995): a joint within `margin` of a limit
     and heading for it has its column of J scaled by its distance to the limit / margin (0 on the
     limit: taken out), so the others make up for it. -> (step [.., 6], A [.., 6, 4], J used)."""
-    step = _mv(position_pinv(J), du)
+    step = mat_vec(position_pinv(J), du)
     room = ((1 - theta.abs()) / max(margin, 1e-6)).clamp(0.0, 1.0)
     heading = (theta * step) > 0
     w = torch.where(heading, room, torch.ones_like(room)).clamp_min(0.0)
     Jw = J * w.unsqueeze(-2)
     A = w.unsqueeze(-1) * position_pinv(Jw)
-    return _mv(A, du), A, Jw
+    return mat_vec(A, du), A, Jw
 
 
 def rehearse(net, u_all: torch.Tensor, start: torch.Tensor, start_mask: torch.Tensor, closed: bool = False):
@@ -381,8 +378,8 @@ def _track_loop(net, uplant, u_all, u_px, x_ref, crit, theta, fine_steps, online
             home = home + opt.follow_rate * (ref - home)  # towards the branch's answers at follow_rate
             ref = home
         ref = ref.clamp(-1 + opt.margin, 1 - opt.margin)
-        pull = _capped(opt.pull * same * _mv(N, ref - theta), pull_max)
-        back = _mv(N, theta.clamp(-1 + opt.margin, 1 - opt.margin) - theta)
+        pull = _capped(opt.pull * same * mat_vec(N, ref - theta), pull_max)
+        back = mat_vec(N, theta.clamp(-1 + opt.margin, 1 - opt.margin) - theta)
         step = _limited(theta, _capped(step + pull + back, step_max))
         target = torch.where(far.unsqueeze(-1), th_crit, theta + step)
         chain = torch.where(far.unsqueeze(-1), th_crit, ref)  # a coarse move starts the chain anew
@@ -406,7 +403,7 @@ def _track_loop(net, uplant, u_all, u_px, x_ref, crit, theta, fine_steps, online
         result = ReachResult(torch.stack(thetas), torch.stack(vs), torch.stack(xs), torch.stack(outs), moves)
         parts.append(reach_errors(result, x_ref[p:p + 1], u_px[p:p + 1], u_half))
         coarse.append(far)
-        branch_d.append(_mv(N, ref - theta).norm(dim=-1))
+        branch_d.append(mat_vec(N, ref - theta).norm(dim=-1))
     return parts, torch.cat(coarse, dim=1), torch.cat(branch_d, dim=1)
 
 

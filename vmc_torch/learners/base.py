@@ -15,6 +15,7 @@ import torch
 from ..criteria import Criterion
 from ..errors import CheckpointError, ConfigError, DataError, check_last_dim
 from ..lattice import Lattice, Schedules
+from ..linalg import mat_vec
 
 
 class UnitPlant:
@@ -440,7 +441,7 @@ def secant_gain(dv: torch.Tensor) -> torch.Tensor:
 def broyden_update(A: torch.Tensor, dtheta: torch.Tensor, dv: torch.Tensor, rate=1.0) -> torch.Tensor:
     """The rank-one secant step of Eq. (26): A + rate (dtheta - A dv) dv^T / ||dv||^2 (Broyden's
     update at rate 1), skipped where ||dv||^2 is tiny.  A [..., 6, 4]; rate a float or [...]."""
-    err = (rate * secant_gain(dv)).unsqueeze(-1) * (dtheta - (A @ dv.unsqueeze(-1)).squeeze(-1))
+    err = (rate * secant_gain(dv)).unsqueeze(-1) * (dtheta - mat_vec(A, dv))
     return torch.addcmul(A, err.unsqueeze(-1), dv.unsqueeze(-2))
 
 

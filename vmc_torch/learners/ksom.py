@@ -14,7 +14,7 @@ import torch
 
 from ..criteria import Criterion
 from ..errors import ConfigError
-from ..linalg import solve_spd_right
+from ..linalg import mat_vec, solve_spd_right
 from .base import TEST_TIME, Explores, Learner, SOMOptions, UnitPlant, check_explore, per_seed, secant_gain, uniform
 from .reach import Broyden
 
@@ -150,7 +150,7 @@ class KSOM(Explores, Learner):
             M = torch.bmm(A.reshape(S, L, n * 4).transpose(1, 2), hw).view(S, n, 4, T, 4)
             hAw = M.diagonal(dim1=2, dim2=4).sum(-1).transpose(1, 2)  # [S, T, 6]
         else:
-            hAw = torch.bmm(h, (A @ w.unsqueeze(-1)).squeeze(-1))
+            hAw = torch.bmm(h, mat_vec(A, w))
         b = (torch.bmm(h, theta) - hAw) / s  # [S, T, 6]
         A_bar = (torch.bmm(h, A.reshape(S, L, n * 4)) / s).reshape(S, T, n, 4)  # [S, T, 6, 4]
         return b, A_bar
@@ -197,13 +197,12 @@ class KSOM(Explores, Learner):
         w, theta, A = (self._gather(k, index) for k in ("w", "theta", "A"))
         b, A_bar = self.blend(h.unsqueeze(1), w, theta, A)
         b, A_bar = b[:, 0], A_bar[:, 0]  # [S, 6], [S, 6, 4]
-        mv = lambda M, v: (M @ v.unsqueeze(-1)).squeeze(-1)
         explore = streams.get("explore", 0.0)  # [S, 6]: this step's perturbation of the fine move
         bound = 1.0 - self.train_margin  # the training limiter, inside the range (none with limiter=false)
         inner = (lambda th: th.clamp(-bound, bound)) if plant.limiter and self.train_margin > 0 else (lambda th: th)
-        theta0, _ = plant.command(inner(b + mv(A_bar, u_t)))  # Eq. (7), coarse
+        theta0, _ = plant.command(inner(b + mat_vec(A_bar, u_t)))  # Eq. (7), coarse
         v0, _ = plant.observe(theta0)
-        theta1, _ = plant.command(inner(theta0 + mv(A_bar, u_t - v0) + explore))  # Eq. (8), fine, explored
+        theta1, _ = plant.command(inner(theta0 + mat_vec(A_bar, u_t - v0) + explore))  # Eq. (8), fine, explored
         v1, x1 = plant.observe(theta1)
         dv = v1 - v0  # Eq. (9)
         dtheta_out = theta1 - theta0  # Eq. (10)
@@ -213,16 +212,16 @@ class KSOM(Explores, Learner):
             # Eqs. (11)-(12), each neuron's own error: Delta theta_gamma = h_gamma (theta_0 -
             # theta_gamma - A_gamma (v_0 - w_gamma)), Delta A_gamma = h_gamma (dtheta - A_gamma dv)
             # dv^T / ||dv||^2 (brackets [S, W, 6]; local linear maps, each fitted to this sample)
-            e_theta = theta0.unsqueeze(1) - theta - mv(A, v0.unsqueeze(1) - w)
-            e_A = dtheta_out.unsqueeze(1) - mv(A, dv.unsqueeze(1))
+            e_theta = theta0.unsqueeze(1) - theta - mat_vec(A, v0.unsqueeze(1) - w)
+            e_A = dtheta_out.unsqueeze(1) - mat_vec(A, dv.unsqueeze(1))
             weight = h.unsqueeze(-1)  # h_gamma, [S, L or W, 1]
             if self.self_motion_pull > 0:
                 e_theta = e_theta - self.self_motion_pull * self_motion(A, theta)
         else:
             # Eq. (11): Delta theta_gamma = (h_gamma / s) e_theta; Eq. (12): Delta A_gamma =
             # (h_gamma / s) e_A dv^T / ||dv||^2; the brackets [S, 1, 6] are the same for every gamma
-            e_theta = (theta0 - (b + mv(A_bar, v0))).unsqueeze(1)
-            e_A = (dtheta_out - mv(A_bar, dv)).unsqueeze(1)
+            e_theta = (theta0 - (b + mat_vec(A_bar, v0))).unsqueeze(1)
+            e_A = (dtheta_out - mat_vec(A_bar, dv)).unsqueeze(1)
             weight = hs
         outer = e_A.unsqueeze(-1) * dv.view(-1, 1, 1, 4)  # [S, 1 or W, 6, 4]
         # Eqs. (13)-(15), all from the parameters before this step (one fused op per tensor)
@@ -256,5 +255,5 @@ class KSOM(Explores, Learner):
         sigma = self.schedules.pairs["sigma"][1]  # Eq. (7) with the final spread of Eq. (16)
         h = self.lattice.neighbourhood(mu, sigma)  # [S, T, L]
         b, A_bar = self.blend(h)
-        theta0 = b + (A_bar @ u.unsqueeze(-1)).squeeze(-1)
+        theta0 = b + mat_vec(A_bar, u)
         return theta0, A_bar

@@ -23,6 +23,7 @@ from typing import Callable, Optional, Sequence
 import torch
 
 from ..errors import ConfigError
+from ..linalg import mat_vec
 from .base import ReachResult, UnitPlant, broyden_update
 
 # reaches one fine step may probe (fixed shapes, see Probe): this share of a batch, and at least
@@ -106,7 +107,7 @@ def reach(query: Callable, u: torch.Tensor, plant: UnitPlant, criterion, theta_c
         r.k = k
         for p in parts:
             p.before_step(r)
-        r.step = (r.A @ (u - r.v).unsqueeze(-1)).squeeze(-1)  # Eq. (28)
+        r.step = mat_vec(r.A, u - r.v)  # Eq. (28)
         r.restart = torch.zeros_like(r.outside)
         for p in parts:
             p.shape_step(r)

@@ -50,11 +50,11 @@ import torch
 
 from ..criteria import Candidates, choose
 from ..errors import ConfigError
-from ..linalg import UNROLL_MIN_BATCH, solve_spd_right, written_out
+from ..linalg import UNROLL_MIN_BATCH, mat_vec, solve_spd_right, written_out
 from .base import TEST_TIME, Explores, UnitPlant, broyden_update, check_explore
 from .reach import (Backtrack, Broyden, LandingJacobian, LimitAware, Probe, Restarts, StallWatch, free_step,
                     step_into_limits)
-from .sc_paper import SubclusterOptions, SubclusterSOM, _mv
+from .sc_paper import SubclusterOptions, SubclusterSOM
 
 JACOBIAN_RULES = ("rls", "eq26")
 # quadratic: where the first fine step takes the model's Jacobian: at the anchor (the constant A),
@@ -316,13 +316,12 @@ class RedundantSOM(Explores, SubclusterSOM):
             return 0.0
         moved = live & (h_sub > 1e-9)
         rows = pack.row(beta)  # [S]: each seed's row of Eq. (21)'s beta
-        n_rows = moved.shape[0]
-        if self.sigma_sub > ONE_MOVED_SIGMA or n_rows < UNROLL_MIN_BATCH:
+        if self.sigma_sub > ONE_MOVED_SIGMA or moved.shape[0] < UNROLL_MIN_BATCH:
             v, _ = plant.observe(bank["theta"])
             v = torch.where(moved.unsqueeze(-1), v, bank["v"])
         else:  # only beta can move (ONE_MOVED_SIGMA): look at those S centres, not at every row
-            v = bank["v"].index_put((rows,), torch.where(moved[rows].unsqueeze(-1), self._observe_rows(
-                plant, bank["theta"], rows), bank["v"][rows]))
+            seen = self._observe_rows(plant, bank["theta"], rows)
+            v = bank["v"].index_put((rows,), torch.where(moved[rows].unsqueeze(-1), seen, bank["v"][rows]))
         if self.quadratic:  # the model is around the anchor: re-centre it where the anchor moved
             self._recentre(bank, v - bank["v"], rows)
         bank["v"] = v
@@ -356,7 +355,7 @@ class RedundantSOM(Explores, SubclusterSOM):
     def coarse_offset(self, bank, mu, u, pack) -> torch.Tensor:
         if not self.quadratic:
             return super().coarse_offset(bank, mu, u, pack)
-        return _mv(bank["M"], quad_features(self.E, u - bank["v"]))
+        return mat_vec(bank["M"], quad_features(self.E, u - bank["v"]))
 
     def fine_step(self, bank, v0, u) -> torch.Tensor:
         if not self.quadratic or self.fine_point == "anchor":
@@ -365,7 +364,7 @@ class RedundantSOM(Explores, SubclusterSOM):
         at = v0 + e / 2 if self.fine_point == "midpoint" else v0
         # J(at) e = M [e, dphi(at) e]: dphi(at) e = sum_km E_pkm e_k at_m (vectors, not the 6 x 4 J)
         bilinear = sym_products(self.E, e, at - bank["v"])
-        return _mv(bank["M"], torch.cat([e, bilinear / QUAD_SCALE], dim=-1))
+        return mat_vec(bank["M"], torch.cat([e, bilinear / QUAD_SCALE], dim=-1))
 
     def fine_excitation(self, streams, pack) -> torch.Tensor | float:
         explore = streams.get("explore")
@@ -505,9 +504,9 @@ class RedundantSOM(Explores, SubclusterSOM):
             mask = mask & (err <= self.max_error_ratio * best)
         offset = c.theta0 - c.theta_centre
         if self.quadratic:  # Eq. (23) to second order around the anchor
-            offset = _mv(self.gather_neuron("M", mu), quad_features(self.E, u.unsqueeze(-2) - v_anchor))
+            offset = mat_vec(self.gather_neuron("M", mu), quad_features(self.E, u.unsqueeze(-2) - v_anchor))
         elif self.anchor:  # Eq. (23) around the anchor v^j instead of w_mu
-            offset = _mv(c.A, u.unsqueeze(-2) - v_anchor)
+            offset = mat_vec(c.A, u.unsqueeze(-2) - v_anchor)
         theta0 = c.theta_centre + offset
         if self.limit_aware:
             inside = mask & (theta0.abs() <= 1).all(-1)
@@ -566,7 +565,7 @@ class RedundantSOM(Explores, SubclusterSOM):
         g, j = torch.gather(gam, 2, pick // ncap), pick % ncap  # neuron and slot of each
         idx2 = self.seeds.view(-1, 1, 1)
         th, A, v = self.state["theta"][idx2, g, j], self.state["A"][idx2, g, j], self.state["v"][idx2, g, j]
-        offset = _mv(A, u.unsqueeze(2) - v)
+        offset = mat_vec(A, u.unsqueeze(2) - v)
         if self.limit_aware:
             offset = free_step(th, offset)
             offset = offset * step_into_limits(th, offset).unsqueeze(-1)

@@ -13,7 +13,7 @@ import torch
 
 from ..criteria import Candidates, Criterion, choose, condition_number
 from ..errors import ConfigError
-from ..linalg import UNROLL_MIN_BATCH
+from ..linalg import UNROLL_MIN_BATCH, mat_vec
 from .base import Learner, SOMOptions, UnitPlant, broyden_update, per_seed, uniform
 
 A_INIT = ("nearest", "random")
@@ -29,10 +29,6 @@ LOOKAHEAD_MIN_SEEDS = 8
 def _round_up(n: int, step: int) -> int:
     """The least multiple of step that is >= n."""
     return -(-n // step) * step
-
-
-def _mv(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    return (M @ v.unsqueeze(-1)).squeeze(-1)
 
 
 @dataclass
@@ -336,11 +332,11 @@ class SubclusterSOM(Learner):
 
     def coarse_offset(self, bank, mu, u, pack: SlotPack) -> torch.Tensor:
         """The training coarse move of Eq. (23) from each centre: A (u - anchor), u [P, 4] -> [P, 6]."""
-        return _mv(bank["A"], u - self.coarse_anchor(bank, mu, pack))
+        return mat_vec(bank["A"], u - self.coarse_anchor(bank, mu, pack))
 
     def fine_step(self, bank, v0, u) -> torch.Tensor:
         """The training fine move Eq. (24) from the landings v0 [..., 4] to u [..., 4]: A (u - v0) [..., 6]."""
-        return _mv(bank["A"], u - v0)
+        return mat_vec(bank["A"], u - v0)
 
     def fine_excitation(self, streams, pack: SlotPack) -> torch.Tensor | float:
         """Added to the training fine move of Eq. (24), per row; §4.2: nothing."""
@@ -371,7 +367,7 @@ class SubclusterSOM(Learner):
         A = self.gather_neuron("A", mu)  # [S, T, C, 6, 4]
         w_mu = self.gather_neuron("w", mu)  # [S, T, 4]
         mask = torch.arange(self.capacity, device=self.device) < self.gather_neuron("count", mu).unsqueeze(-1)
-        theta0 = th + _mv(A, (u - w_mu).unsqueeze(-2))  # Eq. (23)/(27)
+        theta0 = th + mat_vec(A, (u - w_mu).unsqueeze(-2))  # Eq. (23)/(27)
         cond = self.cond()[self.seeds.view(-1, 1), mu]  # [S, T, C]
         return Candidates(th, theta0, A, mask, cond, theta_current), mu
 
@@ -451,7 +447,7 @@ class SubclusterSOM(Learner):
         h = torch.exp(-d2 / sigma ** 2) * similar
         h = h / h.sum(-1, keepdim=True)
         w_g = self.gather_neuron("w", gam)  # [S, T, M, 4]
-        theta0 = (h.unsqueeze(-1) * (th_b + _mv(A_b, u.unsqueeze(2) - w_g))).sum(2)  # Eq. (32)
+        theta0 = (h.unsqueeze(-1) * (th_b + mat_vec(A_b, u.unsqueeze(2) - w_g))).sum(2)  # Eq. (32)
         A_avg = (h[..., None, None] * A_b).sum(2)  # the fine-move map of Eq. (33)
         return theta0, A_avg
 
