@@ -437,7 +437,7 @@ def test_slot_pack_rows_by_hand():
 def test_step_packed_to_the_next_winners_slots_changes_nothing(plant, name, monkeypatch):
     """On a CPU each step works only on the slots its winners can use, packed one row each: the
     step before looked ahead to this sample's winners (their counts + 1, summed over the seeds,
-    rounded up to PACK_STEP). The state is bit for bit that of steps on every seed's whole window,
+    rounded up to pack_step). The state is bit for bit that of steps on every seed's whole window,
     every packed step had a row for each slot it needed, and most steps had fewer rows."""
     import vmc_torch.learners.sc_paper as sc_paper
 
@@ -475,6 +475,18 @@ def test_step_packed_to_the_next_winners_slots_changes_nothing(plant, name, monk
     assert packed > n // 2, f"only {packed} of {n} steps were packed"
     assert len({p for p, _, _ in used[0]}) > 3  # several pack sizes met
     assert any(p is not None and p > need for p, _, need in used[0])  # pad rows were written back
+
+
+def test_pack_rows_grow_with_the_seeds(plant):
+    """A packed step's rows are rounded up to PACK_STEP (64) per PACK_SEEDS (10) seeds: 10 seeds
+    needing 200 rows take 256, 50 seeds needing 1,000 take 1,280 (not 1,024), and a pack as large
+    as every seed's whole window is no pack."""
+    for S, need, rows in ((10, 200, 256), (11, 200, 256), (50, 1000, 1280), (50, 1281, 1600), (50, 10, 320)):
+        lr = build_learner("sc_paper", S, 100, plant.n_joints, "cpu", F64, lattice=[3, 3, 3])
+        lr.next_window(torch.tensor(need))
+        assert lr.ahead == rows, (S, need, lr.ahead)
+    lr.next_window(torch.tensor(50 * lr.slots - 10))  # 50 x 48 slots: the pack would hold them all
+    assert lr.ahead is None
 
 
 def test_subcluster_grow_pads_only():

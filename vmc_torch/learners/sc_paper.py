@@ -175,7 +175,10 @@ class SubclusterSOM(Learner):
 
     # ------------------------------------------------------------------ capacity
     SLOT_STEP = 16  # the slot window is a multiple of this (fewer distinct shapes: fewer recompiles)
-    PACK_STEP = 64  # a packed step's rows are a multiple of this (ditto)
+    PACK_STEP = 64  # a packed step's rows are a multiple of this per PACK_SEEDS seeds (ditto)
+    # ... so a run sweeps about as many pack sizes (graphs to compile) whatever its seeds: the
+    # rows grow from ~S to ~25 S over training (50 seeds a process: 5 sizes of 320 rows, not 21 of 64)
+    PACK_SEEDS = 10
 
     def prepare_chunk(self, t: int, remaining: int) -> int:
         """A step adds at most one sub-cluster per seed, so `C - max(count)` steps are safe; grow
@@ -196,14 +199,18 @@ class SubclusterSOM(Learner):
 
     def next_window(self, needs: torch.Tensor) -> None:
         """The next step's rows: its winners' counts + 1 (room for Case I / II(c)) summed over the
-        seeds, rounded up to PACK_STEP, at most every seed's window; never below the batch from
+        seeds, rounded up to `pack_step`, at most every seed's window; never below the batch from
         which the compiled step takes the written-out forms (linalg.UNROLL_MIN_BATCH): a pack
         changes no result, a form changes the rounding. Late in training the winners hold ~23
         sub-clusters while the largest bank holds ~50: 10 seeds ~256 rows instead of 10 x 48."""
         whole = self.n_seeds * self.slots
         need = int(needs)  # the one host read between steps
-        rows = _round_up(max(need, UNROLL_MIN_BATCH), self.PACK_STEP)
+        rows = _round_up(max(need, UNROLL_MIN_BATCH), self.pack_step())
         self.ahead = rows if rows < whole else None
+
+    def pack_step(self) -> int:
+        """The multiple a packed step's rows are rounded up to: PACK_STEP per PACK_SEEDS seeds."""
+        return self.PACK_STEP * -(-self.n_seeds // self.PACK_SEEDS)
 
     def before_step(self) -> None:
         # the step reads this one attribute, however its rows were chosen: one graph per pack
