@@ -10,9 +10,16 @@ that.  compile_seconds (torch.compile's, cached across runs by inductor's FX gra
 apart from train_seconds.  Every configuration runs --repeat times in this one invocation, so
 the rows compare under the same load; the table gives min and median.  On a GPU (cuda in
 --devices) 1,000 seeds are added, timings are synchronised (pipeline.train) and every step runs
-under torch.cuda.set_sync_debug_mode("error") (a host sync inside a step fails the run).
+under torch.cuda.set_sync_debug_mode("error") (a host sync inside a step fails the run).  It starts
+as the entry points do, with their allocator setting (vmc_torch.malloc; VMC_TORCH_MALLOC=default:
+without), and the machine line says which.
 """
 from __future__ import annotations
+
+if __name__ == "__main__":  # first, before torch: as the entry points start (vmc_torch.malloc)
+    from vmc_torch.malloc import restart_tuned
+
+    restart_tuned()
 
 import argparse
 import os
@@ -39,7 +46,8 @@ def cpu_model() -> str:
 
 def machine(devices) -> str:
     lines = [f"- CPU: {cpu_model()}, {os.cpu_count()} cores; torch {torch.__version__}; "
-             f"python {platform.python_version()}; load average at start {os.getloadavg()[0]:.1f}"]
+             f"python {platform.python_version()}; load average at start {os.getloadavg()[0]:.1f}; "
+             f"GLIBC_TUNABLES={os.environ.get('GLIBC_TUNABLES', '') or '(none)'}"]
     if "cuda" in devices and torch.cuda.is_available():
         lines.append(f"- GPU: {torch.cuda.get_device_name()}")
     else:

@@ -4,6 +4,7 @@ D-H table."""
 from __future__ import annotations
 
 import os
+import platform
 import shutil
 import subprocess
 import sys
@@ -68,3 +69,32 @@ def test_unpacked_wheel_runs_from_another_directory(wheel, tmp_path):
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "mm per pixel" in proc.stdout
+
+
+def test_the_tcache_tunable_is_added_once_next_to_the_users_own():
+    from vmc_torch.malloc import tuned_environment
+
+    assert tuned_environment({"HOME": "/h"}, "glibc") == {"HOME": "/h", "GLIBC_TUNABLES": "glibc.malloc.tcache_count=4096"}
+    kept = tuned_environment({"GLIBC_TUNABLES": "glibc.malloc.trim_threshold=1"}, "glibc")
+    assert kept["GLIBC_TUNABLES"] == "glibc.malloc.trim_threshold=1:glibc.malloc.tcache_count=4096"
+    # set already (the restarted process, or the user's own count), opted out, or not glibc: nothing
+    assert tuned_environment({"GLIBC_TUNABLES": "glibc.malloc.tcache_count=9"}, "glibc") is None
+    assert tuned_environment({"VMC_TORCH_MALLOC": "default"}, "glibc") is None
+    assert tuned_environment({}, "") is None
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc",
+                    reason="the restart is for glibc")
+def test_the_train_entry_composes_its_config_in_the_restarted_process(tmp_path):
+    # the process that composes the config reads its own GLIBC_TUNABLES (a string option shows it)
+    base = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", "VMC_TORCH_MALLOC")}
+
+    def seen(env):
+        proc = subprocess.run([sys.executable, "-m", "vmc_torch.train", "--cfg", "job", "--resolve",
+                               "dtype=${oc.env:GLIBC_TUNABLES,none}"], cwd=tmp_path, env=env,
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        return next(line for line in proc.stdout.splitlines() if line.startswith("dtype:"))
+
+    assert seen(base) == "dtype: glibc.malloc.tcache_count=4096"
+    assert seen({**base, "VMC_TORCH_MALLOC": "default"}) == "dtype: none"

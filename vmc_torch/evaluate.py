@@ -8,6 +8,11 @@ A thin shell: the work is vmc_torch.pipeline's.
 """
 from __future__ import annotations
 
+if __name__ == "__main__":  # first, before torch: glibc reads its tunables only at start-up
+    from .malloc import restart_tuned
+
+    restart_tuned()
+
 import csv
 import json
 import time
