@@ -98,3 +98,22 @@ def test_the_train_entry_composes_its_config_in_the_restarted_process(tmp_path):
 
     assert seen(base) == "dtype: glibc.malloc.tcache_count=4096"
     assert seen({**base, "VMC_TORCH_MALLOC": "default"}) == "dtype: none"
+
+
+def test_the_restart_runs_the_same_command_line_or_goes_on_untuned(monkeypatch):
+    from vmc_torch import malloc
+
+    monkeypatch.setattr(malloc.sys, "platform", "linux")
+    monkeypatch.setattr(malloc.platform, "libc_ver", lambda: ("glibc", "2.36"))
+    monkeypatch.delenv("GLIBC_TUNABLES", raising=False)
+    monkeypatch.delenv("VMC_TORCH_MALLOC", raising=False)
+    calls = []
+    monkeypatch.setattr(malloc.os, "execve", lambda path, argv, env: calls.append((path, argv, env["GLIBC_TUNABLES"])))
+    malloc.restart_tuned()
+    assert calls == [(sys.executable, sys.orig_argv, "glibc.malloc.tcache_count=4096")]
+
+    def refused(*args):
+        raise PermissionError("exec not allowed here")
+
+    monkeypatch.setattr(malloc.os, "execve", refused)
+    malloc.restart_tuned()  # no exec: the process goes on as it started

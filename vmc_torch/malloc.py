@@ -35,11 +35,14 @@ def tuned_environment(environ: Mapping[str, str], libc: str) -> Optional[Dict[st
 def restart_tuned() -> None:
     """Start this process again, same command line, with `tuned_environment` (Linux with glibc);
     else return.  Only for a program's start (`if __name__ == "__main__":`, before torch)."""
-    if not sys.platform.startswith("linux"):
+    if not sys.platform.startswith("linux") or not sys.executable:
         return
     env = tuned_environment(os.environ, platform.libc_ver()[0])
     if env is None:
         return
     sys.stdout.flush()
     sys.stderr.flush()
-    os.execve(sys.executable, sys.orig_argv, env)
+    try:
+        os.execve(sys.executable, sys.orig_argv, env)
+    except OSError:  # (no exec here, e.g. a sandbox): go on as started, glibc's defaults
+        pass
