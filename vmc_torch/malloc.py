@@ -5,8 +5,8 @@ only at start-up, so this must run before anything else, torch included).
 Why: a compiled step's C++ wrapper makes and frees some 150 small tensor objects a call (a view of
 the step's memory pool per buffer); glibc caches 7 freed chunks a size, so most of them went
 through malloc's slower bins: `_int_malloc` was 16 % of a one-seed sc run's training time and 9 %
-of a 10-seed shard's (perf, this 2-core AMD EPYC). With 4,096 a size (bench_train, one after
-another): one seed 18.5 / 19.2 s -> 15.2 / 15.1 s, a 10-seed shard 45.1 -> 42.6 s; the same
+of a 10-seed shard's (perf, this 2-core AMD EPYC). With 4,096 a size (pipeline.train in one
+process, alternated): one seed 19.2 / 18.5 s -> 15.2 / 15.1 s, a 10-seed shard 45.1 -> 42.6 s; the same
 numbers (the allocator only). Off with VMC_TORCH_MALLOC=default; a GLIBC_TUNABLES that already
 sets tcache_count is left as it is.
 """
