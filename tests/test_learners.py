@@ -14,7 +14,7 @@ from vmc_torch.errors import ConfigError
 from vmc_torch.learners import KSOM, SubclusterSOM, UnitPlant, build_learner
 from vmc_torch.learners.ksom import self_motion
 from vmc_torch.plant import Plant
-from vmc_torch.pipeline import draw_streams, make_training_data, seed_generators
+from vmc_torch.pipeline import draw_streams, join_seeds, make_training_data, seed_generators
 
 F64 = torch.float64
 SCHED = {"eta_w": [0.5, 0.1], "eta_t": [0.5, 0.2], "eta_a": [0.9, 0.5], "sigma": [1.0, 0.3]}
@@ -503,6 +503,36 @@ def test_subcluster_grow_pads_only():
         assert torch.count_nonzero(learner.state[k][:, :, 3:]) == 0
     learner.grow(5)  # never shrinks
     assert learner.capacity == 7
+
+
+def test_join_seeds_takes_the_shards_tensors_without_changing_them(plant):
+    """join_seeds hands the shards' states over uncopied (load_state_dict(copy=False): the same
+    storage) and still leaves them as they were: the smaller bank is padded into new tensors and
+    the joined learner's state is torch.cat's own (its first seeds equal the grown shard, bit for
+    bit); the default load copies."""
+    shards = []
+    for seeds, capacity in (([0, 1], 3), ([2], 5)):
+        lr = SubclusterSOM(len(seeds), 10, lattice=[2, 2, 2], **SC_SCHED, capacity=capacity, dtype=F64)
+        lr.init_state(seed_generators(seeds, "cpu", 0))
+        lr.state["theta"] = torch.rand(lr.state["theta"].shape, generator=torch.Generator().manual_seed(seeds[0]),
+                                       dtype=F64)
+        shards.append(lr.state_dict())
+    before = [{k: v.clone() for k, v in st.items()} for st in shards]
+    model = {"name": "sc_paper", "lattice": [2, 2, 2], **SC_SCHED, "capacity": 3}
+    joined = join_seeds(plant, model, 10, [[0, 1], [2]], shards)
+    assert joined.n_seeds == 3 and joined.capacity == 5
+    for st, old in zip(shards, before):
+        assert all(torch.equal(st[k], old[k]) for k in old)
+        assert all(joined.state[k].data_ptr() != st[k].data_ptr() for k in st)
+    assert torch.equal(joined.state["theta"][:2, :, :3], before[0]["theta"])
+    assert torch.count_nonzero(joined.state["theta"][:2, :, 3:]) == 0
+    assert torch.equal(joined.state["theta"][2:], before[1]["theta"])
+    taken = SubclusterSOM(1, 10, lattice=[2, 2, 2], **SC_SCHED, capacity=5, dtype=F64)
+    taken.load_state_dict(shards[1], copy=False)
+    assert taken.state["theta"].data_ptr() == shards[1]["theta"].data_ptr()
+    taken.load_state_dict(shards[1])
+    assert taken.state["theta"].data_ptr() != shards[1]["theta"].data_ptr()
+    assert torch.equal(taken.state["theta"], shards[1]["theta"])
 
 
 # ------------------------------------------------------------------------------------ 3. K threshold

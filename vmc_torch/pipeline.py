@@ -132,9 +132,11 @@ def join_seeds(plant: Plant, model: Mapping, n_train: int, shards: Sequence[Sequ
     grown to the largest capacity first)."""
     name, options = model_options(model)
     parts = []
+    # not copied (1.4 s of a 20-seed sc run: 1.1 GB): nothing here writes to the shards' tensors
+    # (grow pads into new ones) and torch.cat gives the joined learner its own
     for sh, state in zip(shards, states):
         lr = build_learner(name, len(sh), n_train, plant.n_joints, plant.device, plant.dtype, **options)
-        lr.load_state_dict(state)
+        lr.load_state_dict(state, copy=False)
         parts.append(lr)
     if hasattr(parts[0], "grow"):
         capacity = max(lr.capacity for lr in parts)
@@ -142,7 +144,7 @@ def join_seeds(plant: Plant, model: Mapping, n_train: int, shards: Sequence[Sequ
             lr.grow(capacity)
     joined = build_learner(name, sum(len(sh) for sh in shards), n_train, plant.n_joints, plant.device, plant.dtype,
                            **options)
-    joined.load_state_dict({k: torch.cat([lr.state[k] for lr in parts]) for k in parts[0].state})
+    joined.load_state_dict({k: torch.cat([lr.state[k] for lr in parts]) for k in parts[0].state}, copy=False)
     return joined
 
 
@@ -159,7 +161,8 @@ def _train_shard(seeds, progress):
         compile_in_process()
     out = _train_batch(a["plant"], a["model"], seeds, a["n_train"], a["noise_seed"], a["log_dir"], a["log_every"],
                        progress, a["compile"], steps_per_call=a["steps_per_call"])
-    return ({k: v.cpu() for k, v in out.learner.state_dict().items()}, out.learner.robot_moves_per_sample.cpu(),
+    # the learner's own state, not a snapshot (state_dict clones): the learner ends with this call
+    return ({k: v.cpu() for k, v in out.learner.state.items()}, out.learner.robot_moves_per_sample.cpu(),
             out.data_seconds, out.compile_seconds, out.compiled)
 
 

@@ -171,7 +171,10 @@ class Learner:
     def state_dict(self) -> Dict[str, torch.Tensor]:
         return {k: v.clone() for k, v in self.state.items()}  # a snapshot: steps may update in place
 
-    def load_state_dict(self, state: Dict[str, torch.Tensor]) -> None:
+    def load_state_dict(self, state: Dict[str, torch.Tensor], copy: bool = True) -> None:
+        """Take `state`'s tensors (checked against state_shapes) as this learner's state: copies,
+        since steps update in place; copy=False: the tensors themselves where device and dtype
+        already match (a caller that hands over tensors nobody else holds, as join_seeds does)."""
         expected = self.state_shapes()
         for key, shape in expected.items():
             if key not in state:
@@ -181,7 +184,7 @@ class Learner:
                 raise CheckpointError(f"checkpoint tensor {key!r} has shape {list(got)}, expected "
                                       f"{[e if e is not None else '*' for e in shape]} for this {self.name} learner")
         self.state = {k: state[k].to(device=self.device, dtype=self.dtype if state[k].is_floating_point() else None,
-                                     copy=True) for k in expected}  # own copies: steps may update in place
+                                     copy=copy) for k in expected}
 
     def state_shapes(self) -> Dict[str, tuple]:
         raise NotImplementedError

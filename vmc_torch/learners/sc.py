@@ -253,10 +253,10 @@ class RedundantSOM(Explores, SubclusterSOM):
                    if self.fine_jacobian else {}),
                 **({"err": (S, L, None)} if self.track_error > 0 else {})}
 
-    def load_state_dict(self, state) -> None:
+    def load_state_dict(self, state, copy: bool = True) -> None:
         if "moves" in state and "pairs" not in state:  # checkpoints from before the rename
             state = {**state, "pairs": state["moves"]}
-        super().load_state_dict(state)
+        super().load_state_dict(state, copy)
 
     def init_state(self, generators: List[torch.Generator]) -> None:
         super().init_state(generators)

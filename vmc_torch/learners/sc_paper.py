@@ -154,8 +154,8 @@ class SubclusterSOM(Learner):
         return {"w": (S, L, 4), "theta": (S, L, None, n), "A": (S, L, None, n, 4), "count": (S, L),
                 "A0": (S, L, n, 4)}
 
-    def load_state_dict(self, state) -> None:
-        super().load_state_dict(state)
+    def load_state_dict(self, state, copy: bool = True) -> None:
+        super().load_state_dict(state, copy)
         self.capacity = self.slots = self.state["theta"].shape[2]
         self.end_lookahead()
         self._cond = None
