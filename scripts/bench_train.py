@@ -112,7 +112,8 @@ def main(argv=None) -> None:
             f" ({started}); n_train = {args.n_train:,} samples per seed, {args.repeat} run(s) per row "
             f"(min / median of train_seconds), workers = {args.workers} (0: one process per core for more "
             f"than 2 seeds on a CPU).\n\n{machine(devices)}\n\n" + "\n".join(table) + "\n" + eval_line +
-            "\ncompile_seconds: the calls that compiled (first call per shape), apart from train_seconds; "
+            "\ncompile_seconds: the calls that compiled (first call per shape) and the compiler's set-up, apart from "
+            "train_seconds; "
             "inductor's FX graph cache keeps them across runs (a warm cache pays tracing and loading only).\n")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(text)

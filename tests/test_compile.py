@@ -455,6 +455,25 @@ def test_step_runner_falls_back_without_a_compiler(monkeypatch, capsys):
     assert err == ["compile=true: no C++ compiler (test); training runs the eager step"]
 
 
+def test_step_runner_books_the_compilers_set_up_as_compile_seconds(monkeypatch):
+    """Setting the compiler up (its import: ~2.6 s once a process on a 2-core CPU) is compile time,
+    apart from the training time; eager and a fallback book none."""
+    import time
+
+    import vmc_torch.learners.compiled as compiled
+
+    def slow_set_up(fn, *args, **kwargs):
+        time.sleep(0.05)
+        return fn
+
+    monkeypatch.setattr(compiled, "compile_function", slow_set_up)
+    assert StepRunner(lambda x: x + 1, lambda: 0, compile=True, device="cpu").compile_seconds >= 0.05
+    assert StepRunner(lambda x: x + 1, lambda: 0, compile=False, device="cpu").compile_seconds == 0.0
+    monkeypatch.setattr(compiled, "compile_function", lambda *a, **k: time.sleep(0.05))  # no compiler: None
+    runner = StepRunner(lambda x: x + 1, lambda: 0, compile=True, device="cpu")
+    assert not runner.compiled and runner.compile_seconds == 0.0
+
+
 def test_compile_auto_compiles_long_runs_only(monkeypatch):
     """compile=auto: on for runs of AUTO_MIN_STEPS steps where a compiler exists, else off;
     true/false as given; anything else one line naming the value."""

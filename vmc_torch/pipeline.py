@@ -157,13 +157,15 @@ def _train_shard(seeds, progress):
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)
     a = _FORKED
+    t0 = time.perf_counter()
     if a["compile"]:
         compile_in_process()
+    setup = time.perf_counter() - t0  # importing inductor's config (~1.8 s): compile time, as StepRunner books it
     out = _train_batch(a["plant"], a["model"], seeds, a["n_train"], a["noise_seed"], a["log_dir"], a["log_every"],
                        progress, a["compile"], steps_per_call=a["steps_per_call"])
     # the learner's own state, not a snapshot (state_dict clones): the learner ends with this call
     return ({k: v.cpu() for k, v in out.learner.state.items()}, out.learner.robot_moves_per_sample.cpu(),
-            out.data_seconds, out.compile_seconds, out.compiled)
+            out.data_seconds, out.compile_seconds + setup, out.compiled)
 
 
 def _train_batch(plant, model, seeds, n_train, noise_seed, log_dir, log_every, progress, compile=False,

@@ -7,8 +7,8 @@ Inductor's FX graph cache (on by default; TORCHINDUCTOR_CACHE_DIR moves it) keep
 graphs across runs, so a second run with the same shapes pays only tracing and loading.
 
 `StepRunner` calls the compiled step and books the seconds of the calls that compiled (the
-first call after a shape change that was not seen before) as compile seconds, apart from the
-training time.  Where the platform has no compiler (no C++ compiler for the CPU, no triton for
+first call after a shape change that was not seen before) and of setting the compiler up (its
+import, once a process) as compile seconds, apart from the training time.  Where the platform has no compiler (no C++ compiler for the CPU, no triton for
 CUDA) it says so in one line and runs the eager step.
 
 Inside `StepRunner.loop()` a call under a shape key already run checks only the guards that tell
@@ -337,9 +337,11 @@ class StepRunner:
         self.direct = DirectCalls(owner) if use_direct else None
         self._in_loop = False
         if compile:
+            t0 = time.perf_counter()
             fn = compile_function(step, device, "training runs the eager step", log, capture=self.direct is not None)
-            if fn is not None:
+            if fn is not None:  # the compiler's import and set-up (2.6 s once a process, 2-core CPU) are compile time too
                 self.fn, self.compiled = fn, True
+                self.compile_seconds += time.perf_counter() - t0
         self._log = log or _warn
 
     @property
