@@ -201,6 +201,7 @@ def test_seed_shards_in_worker_processes_equal_one_batch(tmp_path, model):
         states.append(checkpoint.load(out / "checkpoint.safetensors")[0])
         r = json.loads((out / "results.json").read_text())
         assert r["n_seeds"] == 3 and len(r["tasks"]["isolated"]["la"]["cartesian_mm"]["per_seed"]) == 3
+        assert r["compile_seconds"] == 0.0  # eager (400 steps: compile=auto is off), sharded or not
     assert states[0].keys() == states[1].keys()
     for k in states[0]:
         if states[0][k].is_floating_point():

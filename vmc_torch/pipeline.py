@@ -157,10 +157,11 @@ def _train_shard(seeds, progress):
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)
     a = _FORKED
-    t0 = time.perf_counter()
+    setup = 0.0  # importing inductor's config (~1.8 s): compile time, as StepRunner books it
     if a["compile"]:
+        t0 = time.perf_counter()
         compile_in_process()
-    setup = time.perf_counter() - t0  # importing inductor's config (~1.8 s): compile time, as StepRunner books it
+        setup = time.perf_counter() - t0
     out = _train_batch(a["plant"], a["model"], seeds, a["n_train"], a["noise_seed"], a["log_dir"], a["log_every"],
                        progress, a["compile"], steps_per_call=a["steps_per_call"])
     # the learner's own state, not a snapshot (state_dict clones): the learner ends with this call
