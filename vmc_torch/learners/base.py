@@ -174,7 +174,7 @@ class Learner:
     def load_state_dict(self, state: Dict[str, torch.Tensor], copy: bool = True) -> None:
         """Take `state`'s tensors (checked against state_shapes) as this learner's state: copies,
         since steps update in place; copy=False: the tensors themselves where device and dtype
-        already match (a caller that hands over tensors nobody else holds, as join_seeds does)."""
+        already match, for a caller whose learner never steps or who hands them over (join_seeds)."""
         expected = self.state_shapes()
         for key, shape in expected.items():
             if key not in state:

@@ -8,8 +8,9 @@ graphs across runs, so a second run with the same shapes pays only tracing and l
 
 `StepRunner` calls the compiled step and books the seconds of the calls that compiled (the
 first call after a shape change that was not seen before) and of setting the compiler up (its
-import, once a process) as compile seconds, apart from the training time.  Where the platform has no compiler (no C++ compiler for the CPU, no triton for
-CUDA) it says so in one line and runs the eager step.
+import, once a process) as compile seconds, apart from the training time.  Where the platform
+has no compiler (no C++ compiler for the CPU, no triton for CUDA) it says so in one line and runs
+the eager step.
 
 Inside `StepRunner.loop()` a call under a shape key already run checks only the guards that tell
 the cached graphs apart (dynamo's skip_guard_eval_unsafe stance: every input tensor's dtype, shape
