@@ -58,8 +58,11 @@ INDUCTOR_OPTIONS = {"realize_opcount_threshold": 4}
 # on a CPU the graph's wrapper in C++, not Python: ~7 % off sc's step (10 seeds, measured; the
 # step calls ~40 kernels), ~3 s more to compile a graph (GPUs: left to inductor's defaults);
 # memory_planning: the step's ~120 intermediate buffers carved from one allocation instead of a
-# malloc each, ~4 % off sc's step (1 and 10 seeds, side by side), the same numbers bit for bit
-CPU_OPTIONS = {"cpp_wrapper": True, "memory_planning": True}
+# malloc each, ~4 % off sc's step (1 and 10 seeds, side by side), the same numbers bit for bit;
+# enable_loop_tail_vec off: a loop's tail (a row's last 6 of 14 RLS features, its 6 joints, 4 px)
+# as scalar code, not a masked vector, which AVX2 loads and stores through a memcpy into a
+# buffer: a 10-seed sc step 0.86-0.92 -> 0.70-0.75 ms, one seed about the same (scripts/bench_step.py)
+CPU_OPTIONS = {"cpp_wrapper": True, "memory_planning": True, "cpp.enable_loop_tail_vec": False}
 RECOMPILE_LIMIT = 64  # shapes one step may be compiled for in a process (dynamo's default is 8)
 # compile=auto compiles runs of at least this many steps: compiling sc's shapes for one seed takes
 # ~58 s on this 2-core CPU with a cold cache (seconds once inductor's cache holds them) and saves
