@@ -474,6 +474,20 @@ def test_step_runner_books_the_compilers_set_up_as_compile_seconds(monkeypatch):
     assert not runner.compiled and runner.compile_seconds == 0.0
 
 
+def test_sharded_fallback_books_no_compile_seconds(monkeypatch):
+    """compile=true where the platform has no compiler, seeds in two forked shards (they inherit
+    the patched check): each shard runs the eager step and books no compile seconds, its
+    in-process set-up included, as StepRunner's fallback books none."""
+    import vmc_torch.learners.compiled as compiled
+    from vmc_torch import pipeline
+
+    monkeypatch.setattr(compiled, "compile_support", lambda device: "no C++ compiler (test)")
+    out = pipeline.train(Plant.default(), {"name": "ksom", "lattice": [3, 3, 3]}, [0, 1, 2, 3], 100, workers=2,
+                         compile="true")
+    assert out.learner.n_seeds == 4 and not out.compiled
+    assert out.compile_seconds == 0.0
+
+
 def test_compile_auto_compiles_long_runs_only(monkeypatch):
     """compile=auto: on for runs of AUTO_MIN_STEPS steps where a compiler exists, else off;
     true/false as given; anything else one line naming the value."""

@@ -164,9 +164,10 @@ def _train_shard(seeds, progress):
         setup = time.perf_counter() - t0
     out = _train_batch(a["plant"], a["model"], seeds, a["n_train"], a["noise_seed"], a["log_dir"], a["log_every"],
                        progress, a["compile"], steps_per_call=a["steps_per_call"])
-    # the learner's own state, not a snapshot (state_dict clones): the learner ends with this call
+    # the learner's own state, not a snapshot (state_dict clones): the learner ends with this call;
+    # the set-up is compile time only where the step compiled (StepRunner's rule: a fallback books none)
     return ({k: v.cpu() for k, v in out.learner.state.items()}, out.learner.robot_moves_per_sample.cpu(),
-            out.data_seconds, out.compile_seconds + setup, out.compiled)
+            out.data_seconds, out.compile_seconds + (setup if out.compiled else 0.0), out.compiled)
 
 
 def _train_batch(plant, model, seeds, n_train, noise_seed, log_dir, log_every, progress, compile=False,
