@@ -12,7 +12,7 @@ from vmc_torch.criteria import Candidates, choose, condition_number
 from vmc_torch.lattice import Lattice
 from vmc_torch.errors import ConfigError
 from vmc_torch.learners import KSOM, SubclusterSOM, UnitPlant, build_learner
-from vmc_torch.learners.base import frozen_gc
+from vmc_torch.learners.compiled import frozen_gc
 from vmc_torch.learners.ksom import self_motion
 from vmc_torch.plant import Plant
 from vmc_torch.pipeline import draw_streams, join_seeds, make_training_data, seed_generators
@@ -918,7 +918,7 @@ def test_fit_hides_older_objects_from_the_collector_and_restores_them(plant, dat
         assert run() == [mine] * 4 and gc.get_freeze_count() == mine
     finally:
         gc.unfreeze()
-    # what fit calls after a graph compiled: the objects made since entry are frozen too
+    # what StepRunner calls after a graph compiled: the objects made since entry are frozen too
     with frozen_gc() as freeze:
         at_entry = gc.get_freeze_count()
         made = [[i] for i in range(1000)]  # 1,001 tracked containers

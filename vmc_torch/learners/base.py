@@ -6,8 +6,6 @@ Learner state is one dict of tensors with a leading seed axis S (it moves and sa
 """
 from __future__ import annotations
 
-import contextlib
-import gc
 import math
 from dataclasses import asdict, dataclass, field, fields
 from typing import Callable, Dict, List, Mapping, Optional
@@ -63,25 +61,6 @@ class ReachResult:
     x: torch.Tensor
     outside: torch.Tensor
     robot_moves: Optional[torch.Tensor] = None  # [...] robot moves made (coarse, fine and backtracks)
-
-
-@contextlib.contextmanager
-def frozen_gc():
-    """Inside: the objects alive at entry, and at each call of the function it yields, are out of
-    the cyclic garbage collector's sight (gc.freeze), so a full collection walks only what was made
-    since; all are given back at the end (gc.unfreeze).  A compiled fit compiles its graphs on their
-    first calls, inside its loop, and dynamo and inductor then keep some 800,000 objects that each
-    later full collection walked (~0.25 s on a 2-core CPU; 4 of them inside a 10-seed shard's steps,
-    3 inside its compiles); the steps themselves make no cycles.  Left as it is where the caller
-    froze objects already (we would give theirs back too)."""
-    if gc.get_freeze_count():
-        yield lambda: None
-        return
-    gc.freeze()
-    try:
-        yield gc.freeze
-    finally:
-        gc.unfreeze()
 
 
 PAIRS = ("eta_w", "eta_t", "eta_a", "sigma")  # the Eq. (16) schedules every lattice learner has
@@ -329,8 +308,7 @@ class Learner:
         outputs: List[Dict[str, torch.Tensor]] = []  # a step's [S, ...] or a block's [k, S, ...]
         t, next_check, next_log = 0, 0, min(log_every, N)
         self.end_lookahead()  # the first step: the chunk's window (no step has looked ahead for it)
-        compiles = step.compiles
-        with step.loop(), frozen_gc() as freeze:
+        with step.loop():
             while t < N:
                 if t == next_check:
                     n = max(1, self.prepare_chunk(t + t_offset, N - t))
@@ -348,9 +326,6 @@ class Learner:
                                         plant, u_next, **{name: v[t] for name, v in stream_steps.items()})
                     outputs.append({name: v.unsqueeze(0) for name, v in out.items()} if block > 1 else out)
                     n = 1
-                if step.compiles != compiles:  # a graph compiled: what it keeps out of the collector's walks
-                    compiles = step.compiles
-                    freeze()
                 t += n
                 if progress is not None:
                     progress.update(n)

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import gc
 import importlib
 import inspect
 import logging
@@ -180,6 +181,25 @@ def compile_function(fn: Callable, device, fallback: str, log=None, backend: str
     if capture:
         backend, options = GraphCapture.around(backend, options), None
     return torch.compile(fn, fullgraph=True, dynamic=False, backend=backend, options=options)
+
+
+@contextlib.contextmanager
+def frozen_gc():
+    """Inside: the objects alive at entry, and at each call of the function it yields, are out of
+    the cyclic garbage collector's sight (gc.freeze), so a full collection walks only what was made
+    since; all are given back at the end (gc.unfreeze).  A compiled step compiles its graphs on
+    their first calls, inside `StepRunner.loop()`, and dynamo and inductor then keep some 800,000
+    objects that each later full collection walked (~0.25 s on a 2-core CPU; 4 of them inside a
+    10-seed shard's steps, 3 inside its compiles); the steps themselves make no cycles.  Left as it
+    is where the caller froze objects already (we would give theirs back too)."""
+    if gc.get_freeze_count():
+        yield lambda: None
+        return
+    gc.freeze()
+    try:
+        yield gc.freeze
+    finally:
+        gc.unfreeze()
 
 
 class GraphCapture:
@@ -340,6 +360,7 @@ class StepRunner:
         use_direct = direct and self.skip_guards and isinstance(getattr(owner, "state", None), dict)
         self.direct = DirectCalls(owner) if use_direct else None
         self._in_loop = False
+        self._freeze: Optional[Callable[[], None]] = None  # inside loop(): frozen_gc's refreeze
         if compile:
             t0 = time.perf_counter()
             fn = compile_function(step, device, "training runs the eager step", log, capture=self.direct is not None)
@@ -362,13 +383,15 @@ class StepRunner:
     def loop(self):
         """The scope of a run of steps (fit's loop; a context manager): no compiled code but the
         step's may run inside it, except under `paused()`; nothing but the step changes the
-        learner or the plant (the direct calls' replays are dropped when it ends)."""
-        with self._stance(True):
-            self._in_loop = True
+        learner or the plant (the direct calls' replays are dropped when it ends).  The objects
+        alive at its start and after each compile are out of the garbage collector's walks
+        (`frozen_gc`)."""
+        with self._stance(True), frozen_gc() as freeze:
+            self._in_loop, self._freeze = True, freeze
             try:
                 yield
             finally:
-                self._in_loop = False
+                self._in_loop, self._freeze = False, None
                 if self.direct:
                     self.direct.clear()
 
@@ -426,6 +449,8 @@ class StepRunner:
         self.compile_seconds += time.perf_counter() - t0
         self.compiles += 1
         self._seen.add(key)
+        if self._freeze is not None:  # what the compile keeps: out of the collector's later walks
+            self._freeze()
         return out
 
 
