@@ -516,6 +516,52 @@ def test_queries_in_target_blocks_are_the_whole_batch(trained):
     assert torch.equal(c.A, lr.state["A"][lr.seeds.view(-1, 1), mu])  # gather_neuron: the advanced index
 
 
+def test_shared_query_computes_candidates_once_per_block_and_answers_the_same(plant, trained, monkeypatch):
+    """Inside shared_query(u, theta_current) the reaches to those targets with each criterion
+    compute the candidates once per block (200 targets in blocks of 32: 7 calls for the three
+    criteria, not 21) and give the unshared reaches bit for bit; other targets reached inside it
+    get their own candidates, not the shared ones."""
+    lr, u = trained
+    up = UnitPlant(plant, limiter=True)
+    lazy = torch.zeros(1, 200, 6, dtype=u.dtype)
+    alone = {crit: lr.reach(u, up, crit, lazy, 3) for crit in ("la", "ma", "mc")}
+    other = u.flip(1) * 0.95  # different targets, the same shape
+    other_alone = lr.reach(other, up, "la", lazy, 3)
+    calls = []
+    candidates = type(lr).candidates
+    monkeypatch.setattr(type(lr), "candidates", lambda self, *a, **k: calls.append(1) or candidates(self, *a, **k))
+    with lr.shared_query(u, lazy):
+        shared = {crit: lr.reach(u, up, crit, lazy, 3) for crit in ("la", "ma", "mc")}
+        assert len(calls) == -(-200 // lr.QUERY_BLOCK) == 7
+        other_shared = lr.reach(other, up, "la", lazy, 3)
+    for crit in alone:
+        assert torch.equal(alone[crit].theta, shared[crit].theta) and torch.equal(alone[crit].v, shared[crit].v), crit
+    assert not torch.equal(alone["la"].theta[0], alone["mc"].theta[0])  # the criteria chose differently
+    assert torch.equal(other_alone.theta, other_shared.theta) and not torch.equal(other_alone.theta, alone["la"].theta)
+    calls.clear()
+    lr.reach(u, up, "la", lazy, 3)  # outside it: computed again
+    assert len(calls) == 7
+
+
+def test_isolated_evaluation_with_sensor_noise_reaches_criterion_by_criterion(plant, trained):
+    """A plant that draws noise is reached criterion by criterion (each reach sees the noise it
+    always saw): la's errors with [la, mc] are those of la alone, over 4 chunks; chunk by chunk
+    (the noise-free order) mc's first chunk would take the noise of la's second."""
+    import copy
+
+    from vmc_torch import pipeline
+    from vmc_torch.plant import SensorNoise
+
+    noisy = copy.copy(plant)
+    noisy.noise = SensorNoise(0.3)
+    lr = trained[0]
+    run = lambda crit: pipeline.evaluate_isolated(lr, noisy, 64, crit, 2, chunk=16, noise_seed=5)  # noqa: E731
+    both, alone = run(["la", "mc"]), run(["la"])
+    assert all(torch.equal(both["la"][k], alone["la"][k]) for k in alone["la"])
+    quiet = pipeline.evaluate_isolated(lr, plant, 64, ["la", "mc"], 2, chunk=16, noise_seed=5)
+    assert not torch.equal(quiet["la"]["pixel"], both["la"]["pixel"])  # the noise was drawn
+
+
 def test_isolated_evaluation_sharded_over_processes_is_identical(plant, trained):
     """pipeline.evaluate_isolated(workers=2) (two forked processes, a shard of the seeds each)
     gives every error tensor of the one-process run, bit for bit, seeds in order."""

@@ -281,8 +281,7 @@ def evaluate_isolated(learner: Learner, plant: Plant, n_test: int, criteria: Seq
     uplant = UnitPlant(plant, limiter=learner.limiter if limiter is None else limiter, generator=noise,
                        normaliser=normaliser)
     S = learner.n_seeds
-    draws_noise = noise is not None and getattr(getattr(plant, "noise", None), "std_px", 0) > 0
-    shards = [list(range(S))] if draws_noise or learner.model_based else shard_seeds(range(S), workers, plant.device)
+    shards = [list(range(S))] if uplant.draws_noise or learner.model_based else shard_seeds(range(S), workers, plant.device)
     if len(shards) == 1:
         return run_isolated(learner, uplant, targets, list(criteria), fine_steps, chunk, compile=compile)
     _FORKED.update(eval=(learner, uplant, targets, list(criteria), fine_steps, chunk, S, compile))

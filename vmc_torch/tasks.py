@@ -104,15 +104,24 @@ def run_isolated(learner, uplant, targets: Dict[str, torch.Tensor], criteria: It
     reach = lambda u, tc, crit: learner.reach(u, uplant, crit, tc, fine_steps)  # noqa: E731
     if compile:
         reach = compile_function(reach, plant.device, "the reach runs eagerly", backend=backend) or reach
-    out: Dict[str, Dict[str, torch.Tensor]] = {}
-    for crit in criteria:
-        parts = []
+    criteria = list(criteria)
+    parts = [[] for _ in criteria]
+
+    def chunk(a: int):
+        u_px = targets["u"][a:a + step]
+        u = norm.u_to_unit(u_px).expand(S, -1, -1)
+        return targets["x"][a:a + step], u_px, u, norm.theta_to_unit(targets["theta_current"][a:a + step]).expand(S, -1, -1)
+
+    if not uplant.draws_noise:  # chunk by chunk, each with every criterion: they share its candidates
         for a in range(0, T, step):
-            x = targets["x"][a:a + step]
-            u_px = targets["u"][a:a + step]
-            u = norm.u_to_unit(u_px).expand(S, -1, -1)
-            tc = norm.theta_to_unit(targets["theta_current"][a:a + step]).expand(S, -1, -1)
-            parts.append(reach_errors(reach(u, tc, crit), x, u_px, u_half))
-        key = crit if isinstance(crit, str) else getattr(crit, "__name__", "custom")
-        out[key] = concat_targets(parts)
-    return out
+            x, u_px, u, tc = chunk(a)
+            with learner.shared_query(u, tc):
+                for i, crit in enumerate(criteria):
+                    parts[i].append(reach_errors(reach(u, tc, crit), x, u_px, u_half))
+    else:  # a noise stream: criterion by criterion, each reach drawing the noise it always drew
+        for i, crit in enumerate(criteria):
+            for a in range(0, T, step):
+                x, u_px, u, tc = chunk(a)
+                parts[i].append(reach_errors(reach(u, tc, crit), x, u_px, u_half))
+    return {(crit if isinstance(crit, str) else getattr(crit, "__name__", "custom")): concat_targets(p)
+            for crit, p in zip(criteria, parts)}

@@ -6,6 +6,7 @@ Learner state is one dict of tensors with a leading seed axis S (it moves and sa
 """
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import asdict, dataclass, field, fields
 from typing import Callable, Dict, List, Mapping, Optional
@@ -31,6 +32,12 @@ class UnitPlant:
         # (a per-seed stream would need a loop over seeds inside the step), so with noise on,
         # S batched networks see different noise draws than S separate runs would
         self.generator = generator
+
+    @property
+    def draws_noise(self) -> bool:
+        """Whether a look draws from `generator` (the plant has sensor noise): the order of the
+        looks then decides which noise each one sees."""
+        return self.generator is not None and getattr(getattr(self.plant, "noise", None), "std_px", 0) > 0
 
     def command(self, theta_unit: torch.Tensor):
         """-> (the command actually sent [..., 6], whether it left the limits [...] bool)."""
@@ -395,6 +402,12 @@ class Learner:
     def query(self, u: torch.Tensor, criterion: Criterion, theta_current: Optional[torch.Tensor]):
         """u [S, T, 4] unit -> (theta0 [S, T, 6] coarse output, A [S, T, 6, 4] for the fine moves)."""
         raise NotImplementedError
+
+    def shared_query(self, u: torch.Tensor, theta_current: Optional[torch.Tensor] = None):
+        """A context in which the reaches to exactly these targets u [S, T, 4] and theta_current (the
+        same tensor objects, e.g. one chunk reached with each criterion in turn) may reuse what their
+        queries share: everything but the criterion's choice.  Default: nothing is shared."""
+        return contextlib.nullcontext()
 
     def reach_parts(self, own_query: bool = True) -> List:
         """The refinements (vmc_torch.learners.reach parts) this learner plugs into its reach;

@@ -488,32 +488,33 @@ class RedundantSOM(Explores, SubclusterSOM):
         return offset * step_into_limits(theta_centre, offset).unsqueeze(-1)
 
     def candidates(self, u: torch.Tensor, theta_current=None):
-        c, mu = super().candidates(u, theta_current)
-        mask = self.trained_only(c.mask, mu)
+        mu, th, A, mask, cond = self.winner_slots(u)
+        mask = self.trained_only(mask, mu)
         v_anchor = self.gather_neuron("v", mu)  # [S, T, C, 4]
         if self.anchor_radius > 0 and self.anchor:  # the linearisation is good near its anchor only
             d = (u.unsqueeze(-2) - v_anchor).norm(dim=-1)  # [S, T, C]
             nearest = torch.where(mask, d, torch.full_like(d, float("inf"))).amin(-1, keepdim=True)
             mask = mask & (d <= nearest + self.anchor_radius)
         if self.max_cond_ratio > 0:  # only well-conditioned Jacobians compete: cond <= ratio x the best
-            best = torch.where(mask, c.cond, torch.full_like(c.cond, float("inf"))).amin(-1, keepdim=True)
-            mask = mask & (c.cond <= self.max_cond_ratio * best)
+            best = torch.where(mask, cond, torch.full_like(cond, float("inf"))).amin(-1, keepdim=True)
+            mask = mask & (cond <= self.max_cond_ratio * best)
         if self.max_error_ratio > 0 and self.track_error > 0:  # only sub-clusters that landed well in training
             err = self.gather_neuron("err", mu)
             best = torch.where(mask, err, torch.full_like(err, float("inf"))).amin(-1, keepdim=True)
             mask = mask & (err <= self.max_error_ratio * best)
-        offset = c.theta0 - c.theta_centre
         if self.quadratic:  # Eq. (23) to second order around the anchor
             offset = mat_vec(self.gather_neuron("M", mu), quad_features(self.E, u.unsqueeze(-2) - v_anchor))
         elif self.anchor:  # Eq. (23) around the anchor v^j instead of w_mu
-            offset = mat_vec(c.A, u.unsqueeze(-2) - v_anchor)
-        theta0 = c.theta_centre + offset
+            offset = mat_vec(A, u.unsqueeze(-2) - v_anchor)
+        else:  # Eq. (23) as §4.2 (the offset as theta0 - theta: its rounding as it always had)
+            offset = (th + mat_vec(A, (u - self.gather_neuron("w", mu)).unsqueeze(-2))) - th
+        theta0 = th + offset
         if self.limit_aware:
             inside = mask & (theta0.abs() <= 1).all(-1)
             mask = torch.where(inside.any(-1, keepdim=True), inside, mask)
-            theta0 = c.theta_centre + self.limit_scaled(c.theta_centre, offset)
-        A_fine = self.gather_neuron("Af", mu) if self.fine_jacobian else c.A  # the map of the fine steps
-        return Candidates(c.theta_centre, theta0, A_fine, mask, c.cond, c.theta_current), mu
+            theta0 = th + self.limit_scaled(th, offset)
+        A_fine = self.gather_neuron("Af", mu) if self.fine_jacobian else A  # the map of the fine steps
+        return Candidates(th, theta0, A_fine, mask, cond, theta_current), mu
 
     def query(self, u: torch.Tensor, criterion="la", theta_current=None):
         """Eq. (27), with branch_anchor > 0 moved to the nearest anchor of the chosen branch (see
@@ -526,11 +527,10 @@ class RedundantSOM(Explores, SubclusterSOM):
     def query_local(self, u: torch.Tensor, criterion="la", theta_current=None):
         """quadratic: `query`'s answer and the chosen sub-cluster's model Jacobian as a function of
         the image: -> (theta0 [S, T, 6], A [S, T, 6, 4], jacobian_at(v [S, T, 4]) -> [S, T, 6, 4])."""
-        theta0, A, M, v_anchor = self.by_target_blocks(lambda ub, tb: self._local(ub, criterion, tb), u, theta_current, 1)
+        theta0, A, M, v_anchor = self.by_target_blocks(lambda c, mu: self._local(c, mu, criterion), u, theta_current, 1)
         return theta0, A, lambda v: quad_jacobian(self.E, M, v - v_anchor)
 
-    def _local(self, u, criterion, theta_current):
-        c, mu = self.candidates(u, theta_current)
+    def _local(self, c, mu, criterion):
         beta = choose(c, criterion)  # as ranked(.., 1)[0]: the query's choice
         idx = self.seeds.view(-1, 1)
         M, v_anchor = self.state["M"][idx, mu, beta], self.state["v"][idx, mu, beta]  # [S, T, 6, 14], [S, T, 4]

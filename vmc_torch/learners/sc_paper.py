@@ -6,6 +6,7 @@ count [S, L] (slot j is live where j < count). Cases I / II(b) / II(c) of step (
 """
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass, replace
 from typing import Dict, List, Optional
 
@@ -148,6 +149,7 @@ class SubclusterSOM(Learner):
         self.ahead: Optional[int] = None  # the rows the last step found the next one needs (next_window)
         self.step_rows: Optional[int] = None  # the rows this step packs its winners' slots in (before_step)
         self._cond: Optional[torch.Tensor] = None  # cache of cond(A) [S, L, C] for criterion mc
+        self._shared: Optional[tuple] = None  # shared_query: (u, theta_current, {block start: candidates})
 
     def state_shapes(self):
         S, L, n = self.n_seeds, self.lattice.size, self.n_joints
@@ -367,15 +369,19 @@ class SubclusterSOM(Learner):
         dead = (self.state["count"] == 0).unsqueeze(1)
         return d2.masked_fill(dead, float("inf")).argmin(dim=-1)
 
+    def winner_slots(self, u: torch.Tensor):
+        """The winners of u [S, T, 4] and their banks: -> (mu [S, T], theta [S, T, C, 6],
+        A [S, T, C, 6, 4], live mask [S, T, C], cond [S, T, C])."""
+        mu = self.winner_live(u)
+        th = self.gather_neuron("theta", mu)
+        A = self.gather_neuron("A", mu)
+        mask = torch.arange(self.capacity, device=self.device) < self.gather_neuron("count", mu).unsqueeze(-1)
+        return mu, th, A, mask, self.cond()[self.seeds.view(-1, 1), mu]
+
     def candidates(self, u: torch.Tensor, theta_current: Optional[torch.Tensor] = None):
         """Every answer of the winner: u [S, T, 4] -> (Candidates with [S, T, C, ...], mu [S, T])."""
-        mu = self.winner_live(u)
-        th = self.gather_neuron("theta", mu)  # [S, T, C, 6]
-        A = self.gather_neuron("A", mu)  # [S, T, C, 6, 4]
-        w_mu = self.gather_neuron("w", mu)  # [S, T, 4]
-        mask = torch.arange(self.capacity, device=self.device) < self.gather_neuron("count", mu).unsqueeze(-1)
-        theta0 = th + mat_vec(A, (u - w_mu).unsqueeze(-2))  # Eq. (23)/(27)
-        cond = self.cond()[self.seeds.view(-1, 1), mu]  # [S, T, C]
+        mu, th, A, mask, cond = self.winner_slots(u)
+        theta0 = th + mat_vec(A, (u - self.gather_neuron("w", mu)).unsqueeze(-2))  # Eq. (23)/(27)
         return Candidates(th, theta0, A, mask, cond, theta_current), mu
 
     def trained_only(self, mask: torch.Tensor, mu: torch.Tensor) -> torch.Tensor:
@@ -394,26 +400,46 @@ class SubclusterSOM(Learner):
     QUERY_BLOCK = 32  # targets a block in an eager query: 20 seeds x 32 x 50 slots = 7 MB of models
 
     def by_target_blocks(self, answer, u: torch.Tensor, theta_current: Optional[torch.Tensor], dim: int):
-        """answer(u, theta_current) -> a tuple of tensors, eagerly in blocks of QUERY_BLOCK targets
-        (u [S, T, 4], theta_current [S, T, 6] or None), each output concatenated along `dim` (its
-        target axis).  A query's candidates are [S, T, C, ...]: for a whole chunk (8,192 seed-
-        targets) each of its temporaries is freshly allocated and page-faulted (the models M alone
-        ~135 MB); blocks reuse memory and stay in cache.  Every op is per target: the same answers,
-        bit for bit.  Compiled, one block."""
-        T, B = u.shape[1], self.QUERY_BLOCK
-        if torch.compiler.is_compiling() or T <= B:
-            return answer(u, theta_current)
-        part = lambda x, a: None if x is None else x[:, a:a + B]
-        parts = [answer(u[:, a:a + B], part(theta_current, a)) for a in range(0, T, B)]
-        return tuple(torch.cat(x, dim) for x in zip(*parts))
+        """answer(candidates, mu) -> a tuple of tensors, from the candidates of u [S, T, 4] (and
+        theta_current [S, T, 6] or None) eagerly in blocks of QUERY_BLOCK targets, each output
+        concatenated along `dim` (its target axis).  A query's candidates are [S, T, C, ...]: for a
+        whole chunk (8,192 seed-targets) each of its temporaries is freshly allocated and
+        page-faulted (the models M alone ~135 MB); blocks reuse memory and stay in cache.  Every op
+        is per target: the same answers, bit for bit.  Compiled, one block.  Inside shared_query
+        of these u and theta_current, each block's candidates are computed once."""
+        T = max(u.shape[1], 1)
+        B = T if torch.compiler.is_compiling() else self.QUERY_BLOCK
+        parts = [answer(*self._block_candidates(u, theta_current, a, B)) for a in range(0, T, B)]
+        return parts[0] if len(parts) == 1 else tuple(torch.cat(x, dim) for x in zip(*parts))
+
+    def _block_candidates(self, u, theta_current, a: int, B: int):
+        """candidates of the targets a:a + B (memoised inside shared_query of exactly u, theta_current)."""
+        block = lambda x: x if x is None or (a == 0 and B >= x.shape[1]) else x[:, a:a + B]  # noqa: E731
+        shared = None if torch.compiler.is_compiling() else self._shared
+        if shared is None or shared[0] is not u or shared[1] is not theta_current:
+            return self.candidates(block(u), block(theta_current))
+        if a not in shared[2]:
+            shared[2][a] = self.candidates(block(u), block(theta_current))
+        return shared[2][a]
+
+    @contextlib.contextmanager
+    def shared_query(self, u: torch.Tensor, theta_current: Optional[torch.Tensor] = None):
+        """Learner.shared_query: the candidates (Eq. 27's answers of the winner, the filters of
+        §4.4) do not depend on the criterion, so the reaches of one chunk with each criterion
+        compute them once, block by block; only the choice and what follows it are per criterion.
+        Eager (a compiled query ignores it); the same answers, bit for bit."""
+        self._shared = (u, theta_current, {})
+        try:
+            yield
+        finally:
+            self._shared = None
 
     def ranked(self, u: torch.Tensor, criterion: Criterion, theta_current: Optional[torch.Tensor], n: int):
         """The criterion's n best candidates of the winner, best first: theta0 [n, S, T, 6],
         A [n, S, T, 6, 4], valid [n, S, T] (False where the neuron has fewer live candidates)."""
-        return self.by_target_blocks(lambda ub, tb: self._ranked(ub, criterion, tb, n), u, theta_current, 2)
+        return self.by_target_blocks(lambda c, mu: self._ranked(c, criterion, n), u, theta_current, 2)
 
-    def _ranked(self, u: torch.Tensor, criterion: Criterion, theta_current: Optional[torch.Tensor], n: int):
-        c, _ = self.candidates(u, theta_current)
+    def _ranked(self, c: Candidates, criterion: Criterion, n: int):
         slots = torch.arange(self.capacity, device=self.device)
         mask, out = c.mask, []
         for _ in range(n):
