@@ -153,6 +153,11 @@ def test_valid_is_box_and_both_images(p64):
     assert torch.equal(p64.valid(x), p64.in_box(x) & p64.rig.visible(x))
     inside = p64.in_box(x)
     assert torch.equal(inside, ((x >= p64.box_lo) & (x <= p64.box_hi)).all(-1))
+    # valid projects only the points in the box: a box larger than the images has both outcomes inside it
+    big = Plant(p64.robot, p64.rig, (p64.box_lo - 0.3).tolist(), (p64.box_hi + 0.3).tolist())
+    seen, inside = big.rig.visible(x), big.in_box(x)
+    assert seen[inside].any() and not seen[inside].all() and not inside.all()
+    assert torch.equal(big.valid(x), inside & seen) and torch.equal(big.valid(x.view(-1, 5, 3)), (inside & seen).view(-1, 5))
 
 
 def test_project_is_the_frozen_rig(p64):

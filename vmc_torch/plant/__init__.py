@@ -156,8 +156,11 @@ class Plant:
         return ((x >= self.box_lo.to(x)) & (x <= self.box_hi.to(x))).all(dim=-1)
 
     def valid(self, x: torch.Tensor) -> torch.Tensor:
-        """[..., 3] m -> [...] bool: inside the box and seen by both cameras."""
-        return self.in_box(x) & self.view.visible(x)
+        """[..., 3] m -> [...] bool: inside the box and seen by both cameras.  Only the points in
+        the box are projected (a boolean index, a host sync: eager data code only): ~3 % of uniform
+        joint draws land in the box, and projecting every draw cost as much as its FK."""
+        inside = self.in_box(x)
+        return inside.masked_scatter(inside, self.view.visible(x[inside]))
 
     # ------------------------------------------------------------------ data
     def sample_joints(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
