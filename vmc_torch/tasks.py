@@ -112,16 +112,18 @@ def run_isolated(learner, uplant, targets: Dict[str, torch.Tensor], criteria: It
         u = norm.u_to_unit(u_px).expand(S, -1, -1)
         return targets["x"][a:a + step], u_px, u, norm.theta_to_unit(targets["theta_current"][a:a + step]).expand(S, -1, -1)
 
+    def reach_chunk(i: int, x, u_px, u, tc) -> None:
+        parts[i].append(reach_errors(reach(u, tc, criteria[i]), x, u_px, u_half))
+
     if not uplant.draws_noise:  # chunk by chunk, each with every criterion: they share its candidates
         for a in range(0, T, step):
             x, u_px, u, tc = chunk(a)
             with learner.shared_query(u, tc):
-                for i, crit in enumerate(criteria):
-                    parts[i].append(reach_errors(reach(u, tc, crit), x, u_px, u_half))
+                for i in range(len(criteria)):
+                    reach_chunk(i, x, u_px, u, tc)
     else:  # a noise stream: criterion by criterion, each reach drawing the noise it always drew
-        for i, crit in enumerate(criteria):
+        for i in range(len(criteria)):
             for a in range(0, T, step):
-                x, u_px, u, tc = chunk(a)
-                parts[i].append(reach_errors(reach(u, tc, crit), x, u_px, u_half))
+                reach_chunk(i, *chunk(a))
     return {(crit if isinstance(crit, str) else getattr(crit, "__name__", "custom")): concat_targets(p)
             for crit, p in zip(criteria, parts)}

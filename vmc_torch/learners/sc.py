@@ -507,7 +507,7 @@ class RedundantSOM(Explores, SubclusterSOM):
         elif self.anchor:  # Eq. (23) around the anchor v^j instead of w_mu
             offset = mat_vec(A, u.unsqueeze(-2) - v_anchor)
         else:  # Eq. (23) as §4.2 (the offset as theta0 - theta: its rounding as it always had)
-            offset = (th + mat_vec(A, (u - self.gather_neuron("w", mu)).unsqueeze(-2))) - th
+            offset = self.coarse_outputs(u, mu, th, A) - th
         theta0 = th + offset
         if self.limit_aware:
             inside = mask & (theta0.abs() <= 1).all(-1)

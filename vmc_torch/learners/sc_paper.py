@@ -378,11 +378,14 @@ class SubclusterSOM(Learner):
         mask = torch.arange(self.capacity, device=self.device) < self.gather_neuron("count", mu).unsqueeze(-1)
         return mu, th, A, mask, self.cond()[self.seeds.view(-1, 1), mu]
 
+    def coarse_outputs(self, u: torch.Tensor, mu: torch.Tensor, th: torch.Tensor, A: torch.Tensor) -> torch.Tensor:
+        """Eq. (23)/(27) for every slot of the winners mu [S, T]: theta^j + A^j (u - w_mu) [S, T, C, 6]."""
+        return th + mat_vec(A, (u - self.gather_neuron("w", mu)).unsqueeze(-2))
+
     def candidates(self, u: torch.Tensor, theta_current: Optional[torch.Tensor] = None):
         """Every answer of the winner: u [S, T, 4] -> (Candidates with [S, T, C, ...], mu [S, T])."""
         mu, th, A, mask, cond = self.winner_slots(u)
-        theta0 = th + mat_vec(A, (u - self.gather_neuron("w", mu)).unsqueeze(-2))  # Eq. (23)/(27)
-        return Candidates(th, theta0, A, mask, cond, theta_current), mu
+        return Candidates(th, self.coarse_outputs(u, mu, th, A), A, mask, cond, theta_current), mu
 
     def trained_only(self, mask: torch.Tensor, mu: torch.Tensor) -> torch.Tensor:
         """The live sub-clusters of the winners mu [S, T] that may answer (mask [S, T, C]); §4.2: all."""
@@ -414,13 +417,11 @@ class SubclusterSOM(Learner):
 
     def _block_candidates(self, u, theta_current, a: int, B: int):
         """candidates of the targets a:a + B (memoised inside shared_query of exactly u, theta_current)."""
-        block = lambda x: x if x is None or (a == 0 and B >= x.shape[1]) else x[:, a:a + B]  # noqa: E731
         shared = None if torch.compiler.is_compiling() else self._shared
-        if shared is None or shared[0] is not u or shared[1] is not theta_current:
-            return self.candidates(block(u), block(theta_current))
-        if a not in shared[2]:
-            shared[2][a] = self.candidates(block(u), block(theta_current))
-        return shared[2][a]
+        memo = shared[2] if shared is not None and shared[0] is u and shared[1] is theta_current else {}
+        if a not in memo:
+            memo[a] = self.candidates(u[:, a:a + B], None if theta_current is None else theta_current[:, a:a + B])
+        return memo[a]
 
     @contextlib.contextmanager
     def shared_query(self, u: torch.Tensor, theta_current: Optional[torch.Tensor] = None):
