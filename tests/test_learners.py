@@ -915,7 +915,9 @@ def test_fit_hides_older_objects_from_the_collector_and_restores_them(plant, dat
     gc.freeze()
     try:
         mine = gc.get_freeze_count()
-        assert run() == [mine] * 4 and gc.get_freeze_count() == mine
+        # neither refrozen (above mine: what the run made joins it) nor given back (0); a frozen object
+        # that dies meanwhile leaves the count, so it may drop by a few (2 of 463,230 in one test run)
+        assert all(mine - 100 <= c <= mine for c in run()) and mine - 100 <= gc.get_freeze_count() <= mine
     finally:
         gc.unfreeze()
     # what StepRunner calls after a graph compiled: the objects made since entry are frozen too
