@@ -579,3 +579,115 @@ def test_compiled_isolated_evaluation_matches_eager(plant64):
             assert got[crit][k].shape == r.shape, k
             assert (got[crit][k].double() - r.double()).abs().max().item() <= 1e-9, f"{crit} {k}"
     assert ref["la"]["cartesian_mm"].shape == (3, 2, 50)
+
+
+def test_step_store_default_follows_its_environment_variable(monkeypatch, tmp_path):
+    """VMC_TORCH_PRECOMPILE: 0 / off turns the store off, a path is its directory, unset or 1 is
+    inductor's cache directory; never on a device it was not measured on."""
+    import os
+
+    from vmc_torch.learners.compiled import PRECOMPILE_ENV, StepStore
+
+    for off in ("0", "off", "false"):
+        monkeypatch.setenv(PRECOMPILE_ENV, off)
+        assert StepStore.default("cpu") is None
+    monkeypatch.setenv(PRECOMPILE_ENV, str(tmp_path))
+    assert StepStore.default("cpu").directory == str(tmp_path)
+    assert StepStore.default("cuda") is None
+    monkeypatch.delenv(PRECOMPILE_ENV)
+    from torch._inductor.runtime.cache_dir_utils import cache_dir
+
+    assert StepStore.default("cpu").directory == os.path.join(cache_dir(), "vmc_torch_steps")
+
+
+def test_step_store_names_a_file_by_what_the_graph_depends_on(plant64, tmp_path):
+    """One file per learner options, sizes, shape key and input shapes; none for a step whose
+    arguments' code is not this package's (its code is not in the file's hash)."""
+    from vmc_torch.learners.compiled import StepStore
+
+    store = StepStore(str(tmp_path))
+    lr, up, U, TH, st = _setup(plant64, "ksom", S=2, n=60)
+    lr.prepare_chunk(0, 60)
+    args, opts = (torch.tensor(0.0, dtype=lr.dtype), U[:, 0], TH[:, 0], up), {"realize_opcount_threshold": 4}
+    path = store.path(lr.step, lr.shape_key(), args, {}, opts)
+    assert path == store.path(lr.step, lr.shape_key(), args, {}, opts) and path.startswith(str(tmp_path))
+    lr3, up3, U3, TH3, _ = _setup(plant64, "ksom", S=3, n=60)
+    lr3.prepare_chunk(0, 60)
+    others = {store.path(lr3.step, lr3.shape_key(), (args[0], U3[:, 0], TH3[:, 0], up3), {}, opts),  # 3 seeds
+              store.path(lr.step, lr.shape_key(), args, {}, {"realize_opcount_threshold": 8}),  # compiler options
+              store.path(lr.step, lr.shape_key(), args[:1] + (U[:, 0].double().clone(), TH[:, 0], up), {}, opts)}
+    assert path not in others and len(others) == 3
+
+    class Foreign:  # a plant of the user's own code
+        pass
+
+    assert store.path(lr.step, lr.shape_key(), args[:3] + (Foreign(),), {}, opts) is None
+
+
+@pytest.mark.skipif(compile_support("cpu") is not None, reason=f"inductor cannot compile here: {compile_support('cpu')}")
+def test_a_precompiled_step_loads_and_trains_bit_for_bit(plant64, tmp_path):
+    """StepStore: a first run aot-compiles each shape key's step and saves it; a second run (a fresh
+    runner and learner) loads every key instead of tracing it (dynamo makes no graph), replays it
+    without dynamo after its first call, and trains to the ordinary compiled step's state bit for
+    bit. A file whose saved guards fail (here: saved for 2 seeds, called with 3) is compiled again."""
+    from torch._dynamo.utils import counters
+
+    from vmc_torch.learners.compiled import StepStore
+
+    def run(S, store):
+        lr, up, U, TH, st = _setup(plant64, "ksom", S=S, n=60)
+        runner = StepRunner(lr.step, lr.shape_key, compile=True, device="cpu", precompile=store)
+        with runner.loop():
+            state = _train(lr, up, U, TH, st, runner)
+        return state, runner
+
+    torch._dynamo.reset()
+    ref, plain = run(2, False)
+    assert plain.store is None and plain.compiles >= 1
+    first = StepStore(str(tmp_path))
+    a, r1 = run(2, first)
+    assert (first.saves, first.loads) == (r1.compiles, 0)
+    torch._dynamo.reset()
+    counters.clear()
+    second = StepStore(str(tmp_path))
+    b, r2 = run(2, second)
+    assert (second.loads, second.saves) == (r2.compiles, 0) and counters["stats"]["unique_graphs"] == 0
+    assert r2.direct_calls == 60 - r2.compiles
+    for k in ref:
+        assert torch.equal(ref[k], a[k]) and torch.equal(ref[k], b[k]), k
+
+    # every file under one name: the 2-seed step loads, its guards (the state's shapes) fail for 3
+    names = sorted(tmp_path.iterdir())
+    shared = StepStore(str(tmp_path))
+    shared.path = lambda *args: str(names[0])
+    c, r3 = run(3, shared)
+    assert shared.saves >= 1 and shared.loads + shared.saves == r3.compiles
+    ref3, _ = run(3, False)
+    assert all(torch.equal(ref3[k], c[k]) for k in ref3)
+    assert shared.load(str(names[0])) is not None  # saved over with a 3-seed step
+
+
+@pytest.mark.skipif(compile_support("cpu") is not None, reason=f"inductor cannot compile here: {compile_support('cpu')}")
+def test_fit_loads_its_steps_from_the_store_with_a_noise_stream(plant64, tmp_path, monkeypatch):
+    """fit(compile=True) through the default store (VMC_TORCH_PRECOMPILE=<dir>): the training plant
+    carries a noise stream (as pipeline.train's does), which fit leaves out of the compiled step's
+    arguments (a torch.Generator makes saved guards unloadable), so a second fit loads every key
+    (dynamo makes no graph) and trains to the same state bit for bit."""
+    from torch._dynamo.utils import counters
+
+    from vmc_torch.learners.compiled import PRECOMPILE_ENV
+
+    monkeypatch.setenv(PRECOMPILE_ENV, str(tmp_path))
+    states = []
+    for run in range(2):
+        torch._dynamo.reset()
+        counters.clear()
+        lr, up, U, TH, st = _setup(plant64, "ksom", S=2, n=60)
+        noisy = UnitPlant(up.plant, limiter=up.limiter, generator=torch.Generator().manual_seed(3))
+        lr.fit(U, TH, noisy, streams=st, compile=True)
+        assert lr.compiled and lr.compiles >= 1
+        states.append(lr.state)
+        graphs = counters["stats"]["unique_graphs"]
+    assert graphs == 0, "the second fit traced its step again"
+    assert len(list(tmp_path.glob("*.bin"))) == lr.compiles and not list(tmp_path.glob("*.unloadable"))
+    assert all(torch.equal(states[0][k], states[1][k]) for k in states[0])

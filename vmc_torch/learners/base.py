@@ -33,6 +33,11 @@ class UnitPlant:
         # S batched networks see different noise draws than S separate runs would
         self.generator = generator
 
+    def without_stream(self) -> "UnitPlant":
+        """This plant without its noise stream (for a compiled step, which draws no noise: a
+        torch.Generator among its arguments' attributes makes its saved guards unloadable)."""
+        return UnitPlant(self.plant, self.limiter, None, self.norm)
+
     @property
     def draws_noise(self) -> bool:
         """Whether a look draws from `generator` (the plant has sensor noise): the order of the
@@ -303,6 +308,8 @@ class Learner:
         robot_moves = torch.zeros(S, device=self.device, dtype=self.dtype)
         step = StepRunner(self.step, self.shape_key, compile and self.compilable(plant), self.device,
                           sync_check=sync_check)
+        if step.compiled:  # (compilable: no noise to draw, so the same numbers)
+            plant = plant.without_stream()
         block = self.block_size(check_steps_per_call(steps_per_call), step.compiled)
         if block > 1:  # the k-step graph instead of the one-step one (which then runs only eagerly)
             step = StepRunner(self.steps, self.shape_key, True, self.device, sync_check=sync_check)

@@ -28,18 +28,30 @@ calls build the same arguments and call the graph itself. Dynamo's frame (buildi
 attributes, the skipped guards, the outputs' bytecode) cost ~0.2 ms a call, a third of a one-seed sc
 step on a 2-core CPU. A step that changes anything else (an attribute, a container, the plant) is
 not replayed: dynamo runs it every call.
+
+Across runs, a key's step is kept whole on disk (`StepStore`, torch's aot_compile): dynamo's
+bytecode and guards with inductor's kernels, so that a later run loads it (~0.3 s) instead of
+tracing it again (~5 s a graph for sc with a warm inductor cache, dynamo's tracing most of it); a
+loaded step checks its saved guards on its first call and is replayed as above. A key the store
+does not hold yet compiles without inductor's FX graph cache (aot_compile bundles the kernels), as
+on a cold cache.
 """
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import gc
+import hashlib
 import importlib
 import inspect
 import logging
+import os
+import platform
 import sys
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable, Dict, Hashable, List, Optional, Tuple
 
 import torch
@@ -83,6 +95,14 @@ STEPS_PER_CALL = 1
 # call through dynamo (bit for bit the same results; 0.15-0.2 ms a call slower on a 2-core Xeon:
 # sc one seed 21.5-22.4 s instead of 13.0-14.8 s, 20 seeds 48.0-51.8 s instead of 43.8-46.3 s)
 DIRECT_CALLS = True
+# precompiled steps (`StepStore`): a shape key's traced and compiled step saved to disk by torch's
+# aot_compile and loaded by later runs instead of traced again (dynamo's tracing was ~85 % of a
+# warm compile). VMC_TORCH_PRECOMPILE=0 turns it off; a path: the store's directory (default:
+# vmc_torch_steps in inductor's cache directory). CPU only (not measured on a GPU).
+PRECOMPILE_ENV = "VMC_TORCH_PRECOMPILE"
+PRECOMPILE_DEVICES = ("cpu",)
+RESTARTS = 3  # aot_compile tries again after dynamo restarts its analysis, up to this many times
+UNLOADABLE = ".unloadable"  # a saved step that did not load is kept under this suffix (StepStore.compile)
 
 
 def check_steps_per_call(value) -> int:
@@ -334,6 +354,140 @@ def _containers(obj) -> dict:
             for k, v in _shallow(obj).items() if isinstance(v, (dict, list)) and k != "state"}
 
 
+class StepStore:
+    """Precompiled steps on disk, one file per (code, platform, learner, shape key, inputs): the
+    step traced and compiled once by torch's aot_compile (dynamo's bytecode, its guards, inductor's
+    kernels, in one artifact) and loaded by later runs instead of traced again.
+
+    The file's name hashes what the graph may depend on that dynamo's saved guards leave out: the
+    source of this package (guards on globals and on functions are not saved), torch, python, the
+    CPU's vector ISA, the compiler's options, the learner's options and sizes, the shape key and
+    every input's shape, dtype and strides.  A loaded step checks its saved guards (the
+    learner's, the plant's and the arguments' attributes) on its first call; if one fails it is
+    compiled again and saved over the old file.  Only for learners and arguments whose classes are
+    this package's own (another class's code is not in the hash).  Any failure to save or load
+    falls back to the ordinary compile: a store changes no result."""
+
+    def __init__(self, directory):
+        self.directory = directory
+        self.loads = 0  # shape keys loaded from the store
+        self.saves = 0  # shape keys compiled and saved
+
+    @classmethod
+    def default(cls, device) -> Optional["StepStore"]:
+        """The store VMC_TORCH_PRECOMPILE names (unset: inductor's cache directory), or None where it
+        is off, the device is not a CPU, or this torch has no aot_compile."""
+        setting = os.environ.get(PRECOMPILE_ENV, "1").strip()
+        if setting in ("0", "false", "off") or torch.device(device).type not in PRECOMPILE_DEVICES:
+            return None
+        if not hasattr(torch.compiler, "load_compiled_function"):
+            return None
+        if setting in ("", "1", "true", "on"):
+            from torch._inductor.runtime.cache_dir_utils import cache_dir
+
+            setting = os.path.join(cache_dir(), "vmc_torch_steps")
+        return cls(setting)
+
+    def path(self, step: Callable, key, args, kwargs, options: dict) -> Optional[str]:
+        """The file of this step's graph under `key`, or None where its code is not all ours."""
+        owner = step.__self__
+        if not all(_ours(x) for x in (owner, *args, *kwargs.values()) if not isinstance(x, torch.Tensor)):
+            return None
+        described = [
+            _package_hash(), torch.__version__, sys.version, platform.machine(),
+            torch.backends.cpu.get_cpu_capability(), sorted(options.items()),
+            f"{type(owner).__module__}.{type(owner).__qualname__}.{step.__name__}", key,
+            [(k, repr(getattr(owner, k, None))) for k in OWNER_FIELDS],
+            sorted((k, _meta(v)) for k, v in owner.state.items()),
+            [_meta(a) for a in args], sorted((k, _meta(v)) for k, v in kwargs.items()),
+        ]
+        digest = hashlib.sha256(repr(described).encode()).hexdigest()[:32]
+        return os.path.join(self.directory, f"{type(owner).__name__}-{digest}.bin")
+
+    def load(self, path: str) -> Optional[Callable]:
+        """The precompiled step saved at `path`, or None (no file, or one this torch cannot load)."""
+        try:
+            with open(path, "rb") as f:
+                return torch.compiler.load_compiled_function(f)
+        except Exception:  # missing, truncated, or from another torch: compile it again
+            return None
+
+    def compile(self, step: Callable, args, kwargs, options: dict, path: str) -> Callable:
+        """aot_compile the step (unbound: the learner is its first argument) and save it at `path`."""
+        from torch._dynamo.exc import RestartAnalysis
+
+        fn = torch.compile(step.__func__, fullgraph=True, dynamic=False, backend="inductor", options=options)
+        for attempt in range(RESTARTS + 1):  # dynamo's own compile restarts its analysis; aot_compile raises
+            try:
+                compiled = fn.aot_compile(((step.__self__, *args), dict(kwargs)))
+                break
+            except RestartAnalysis:  # (e.g. a float it tensorified and must specialise: kept for the next try)
+                if attempt == RESTARTS:
+                    raise
+        try:
+            os.makedirs(self.directory, exist_ok=True)
+            compiled.save_compiled_function(path)
+        except Exception as err:  # a read-only or full disk: this run still has its compiled step
+            _warn(f"compile: the compiled step was not saved to {path} ({type(err).__name__}: {err})")
+            return compiled
+        if self.load(path) is None:  # saved, but not in a form that loads (an attribute its guards cannot pickle):
+            os.replace(path, path + UNLOADABLE)  # later runs compile this key as without a store
+            _warn(f"compile: the compiled step does not load once saved ({path}); later runs trace it as before")
+        else:
+            self.saves += 1
+        return compiled
+
+    @staticmethod
+    def unloadable(path: str) -> bool:
+        """Whether an earlier run found this key's saved step unloadable (`compile`)."""
+        return os.path.exists(path + UNLOADABLE)
+
+
+# what of the learner names its step's file (with the shape key and the state's shapes): its
+# other attributes are in the saved guards, and some (fit's counters) change between fits
+OWNER_FIELDS = ("options", "n_seeds", "n_train", "n_joints", "dtype", "device", "capacity")
+
+
+def _ours(obj, depth: int = 2) -> bool:
+    """Whether obj's class and (to `depth`) those of its attributes are this package's, torch's or
+    builtins: the code the store's hash covers."""
+    module = type(obj).__module__ or ""
+    if not (module == "builtins" or module.split(".")[0] in ("vmc_torch", "torch")):
+        return False
+    if depth == 0 or not hasattr(obj, "__dict__") or module == "builtins":
+        return True
+    return all(_ours(v, depth - 1) for v in vars(obj).values() if not isinstance(v, torch.Tensor))
+
+
+@functools.lru_cache(maxsize=1)
+def _package_hash() -> str:
+    """sha256 of every .py file of this package (names and contents)."""
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for f in sorted(root.rglob("*.py")):
+        h.update(str(f.relative_to(root)).encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+def _meta(x):
+    """A tensor's shape, strides, dtype and device; anything else: its type and scalar attributes."""
+    if isinstance(x, torch.Tensor):
+        return (tuple(x.shape), x.stride(), str(x.dtype), str(x.device))
+    return (f"{type(x).__module__}.{type(x).__qualname__}", _scalars(x))
+
+
+def _scalars(obj) -> list:
+    """obj's attributes that are plain values (numbers, strings, tuples of them, dataclasses), by repr."""
+    plain = (bool, int, float, str, type(None), torch.dtype, torch.device)
+    out = []
+    for k, v in sorted(_shallow(obj).items()):
+        if isinstance(v, plain) or (isinstance(v, (tuple, list)) and all(isinstance(x, plain) for x in v)) \
+                or dataclasses.is_dataclass(v):
+            out.append((k, repr(v)))
+    return out
+
+
 class StepRunner:
     """step(t, u_t, theta_t, plant, **streams), compiled or eager.
 
@@ -342,10 +496,12 @@ class StepRunner:
     guard (in `loop()` the others check only the guards that tell the graphs apart, and a key's
     calls after its first one call its graph directly: `DirectCalls`, for a step bound to a
     learner; direct: None = DIRECT_CALLS).  skip_guards=False: every call checks every guard
-    (and runs through dynamo)."""
+    (and runs through dynamo).  precompile: None = `StepStore.default`, False: none, or a
+    StepStore: where a step with direct calls saves and loads each key's compiled step."""
 
     def __init__(self, step: Callable, key: Callable[[], Hashable], compile: bool, device, log=None,
-                 sync_check: bool = False, skip_guards: bool = True, direct: Optional[bool] = None):
+                 sync_check: bool = False, skip_guards: bool = True, direct: Optional[bool] = None,
+                 precompile=None):
         self.sync_check = sync_check and torch.device(device).type == "cuda"  # a host sync in a step raises
         self.eager = step
         self.key = key
@@ -361,12 +517,19 @@ class StepRunner:
         self.direct = DirectCalls(owner) if use_direct else None
         self._in_loop = False
         self._freeze: Optional[Callable[[], None]] = None  # inside loop(): frozen_gc's refreeze
+        self.store: Optional[StepStore] = None
+        self._precompiled: Dict[Hashable, Callable] = {}  # key -> its step from the store
         if compile:
             t0 = time.perf_counter()
             fn = compile_function(step, device, "training runs the eager step", log, capture=self.direct is not None)
             if fn is not None:  # the compiler's import and set-up (2.6 s once a process, 2-core CPU) are compile time too
                 self.fn, self.compiled = fn, True
                 self.compile_seconds += time.perf_counter() - t0
+                if self.direct is not None and isinstance(precompile, StepStore):
+                    self.store = precompile
+                elif self.direct is not None and precompile is not False:
+                    self.store = StepStore.default(device)
+                self._options = {**INDUCTOR_OPTIONS, **(CPU_OPTIONS if torch.device(device).type == "cpu" else {})}
         self._log = log or _warn
 
     @property
@@ -425,7 +588,9 @@ class StepRunner:
             if key in direct.replays:  # refused: dynamo every call
                 direct = None
         before = direct.before(args, kwargs) if direct is not None else None
-        if key in self._seen:
+        if key in self._precompiled:  # (its replay refused: the store's step every call, guards checked)
+            out = self._precompiled[key](self.eager.__self__, *args, **kwargs)
+        elif key in self._seen:
             out = self.fn(*args, **kwargs)
         else:
             out = self._first_call(key, args, kwargs)
@@ -437,7 +602,9 @@ class StepRunner:
         t0 = time.perf_counter()
         try:
             with self._stance(False):  # a new key: every guard
-                out = self.fn(*args, **kwargs)
+                out = self._from_store(key, args, kwargs) if self.store is not None else None
+                if out is None:
+                    out = self.fn(*args, **kwargs)
         except Exception as err:  # the backend failed to build: no state was touched yet
             if not _compile_failure(err):
                 raise
@@ -452,6 +619,55 @@ class StepRunner:
         if self._freeze is not None:  # what the compile keeps: out of the collector's later walks
             self._freeze()
         return out
+
+
+    def _from_store(self, key, args, kwargs) -> Optional[Dict[str, torch.Tensor]]:
+        """The first call of `key` through the store: its saved step where one loads and its guards
+        pass, else compiled by aot_compile and saved; None where neither works (dynamo's path then)."""
+        path = self.store.path(self.eager, key, args, kwargs, self._options)
+        if path is None or self.store.unloadable(path):
+            return None
+        owner = self.eager.__self__
+        fn = self.store.load(path)
+        if fn is not None and _guards_pass(fn, owner, args, kwargs):
+            self.store.loads += 1
+        else:
+            try:
+                fn = self.store.compile(self.eager, args, kwargs, self._options, path)
+            except Exception as err:  # aot_compile cannot take this step: compile it as before
+                self._log(f"compile: the step could not be precompiled ({type(err).__name__}: "
+                          f"{str(err).strip().splitlines()[0] if str(err).strip() else ''}); compiling it in this run only")
+                self.store = None
+                return None
+        self._precompiled[key] = _capturing(fn)
+        return self._precompiled[key](owner, *args, **kwargs)
+
+
+def _guards_pass(fn, owner, args, kwargs) -> bool:
+    """Whether a loaded step's saved guards hold for this call (False where they cannot be read)."""
+    try:
+        return bool(fn.guard_check(owner, *args, **kwargs))
+    except Exception:
+        return False
+
+
+def _capturing(fn):
+    """A precompiled step whose graph leaves (graph, its arguments, its outputs) in GraphCapture.last
+    on each call, as GraphCapture's graphs do (DirectCalls records its replay from them); as it is
+    where this torch's aot_compile keeps its graph elsewhere (no replay: the step every call)."""
+    try:
+        scope, name = fn.fn.__globals__, fn._artifacts.backend_id
+        graph = scope[name]
+    except (AttributeError, KeyError):
+        return fn
+
+    def call(*args):
+        outs = graph(*args)
+        GraphCapture.last = (graph, args, outs)
+        return outs
+
+    scope[name] = call
+    return fn
 
 
 def _compile_failure(err: Exception) -> bool:
