@@ -32,6 +32,7 @@ from pathlib import Path
 import torch
 
 from vmc_torch import pipeline
+from vmc_torch.learners.compiled import PRECOMPILE_ENV
 
 
 def cpu_model() -> str:
@@ -47,7 +48,8 @@ def cpu_model() -> str:
 def machine(devices) -> str:
     lines = [f"- CPU: {cpu_model()}, {os.cpu_count()} cores; torch {torch.__version__}; "
              f"python {platform.python_version()}; load average at start {os.getloadavg()[0]:.1f}; "
-             f"GLIBC_TUNABLES={os.environ.get('GLIBC_TUNABLES', '') or '(none)'}"]
+             f"GLIBC_TUNABLES={os.environ.get('GLIBC_TUNABLES', '') or '(none)'}; "
+             f"{PRECOMPILE_ENV}={os.environ.get(PRECOMPILE_ENV, '') or '(unset: the step store on)'}"]
     if "cuda" in devices and torch.cuda.is_available():
         lines.append(f"- GPU: {torch.cuda.get_device_name()}")
     else:
@@ -114,7 +116,8 @@ def main(argv=None) -> None:
             f"than 2 seeds on a CPU).\n\n{machine(devices)}\n\n" + "\n".join(table) + "\n" + eval_line +
             "\ncompile_seconds: the calls that compiled (first call per shape) and the compiler's set-up, apart from "
             "train_seconds; "
-            "inductor's FX graph cache keeps them across runs (a warm cache pays tracing and loading only).\n")
+            "the step store keeps each shape key's traced and compiled step across runs (a later run loads it), "
+            "inductor's FX graph cache its kernels where the store is off (a warm cache pays tracing and loading).\n")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(text)
     print(text)
