@@ -600,9 +600,9 @@ def test_step_store_default_follows_its_environment_variable(monkeypatch, tmp_pa
     assert StepStore.default("cpu").directory == os.path.join(cache_dir(), "vmc_torch_steps")
 
 
-def test_step_store_names_a_file_by_what_the_graph_depends_on(plant64, tmp_path):
-    """One file per learner options, sizes, shape key and input shapes; none for a step whose
-    arguments' code is not this package's (its code is not in the file's hash)."""
+def test_step_store_names_a_folder_by_what_the_graph_depends_on(plant64, tmp_path):
+    """One folder per learner, sizes, shape key, input shapes and compiler options; none for a step
+    whose arguments' code is not this package's (its modules' sources are not checked)."""
     from vmc_torch.learners.compiled import StepStore
 
     store = StepStore(str(tmp_path))
@@ -655,6 +655,17 @@ def test_a_precompiled_step_loads_and_trains_bit_for_bit(plant64, tmp_path):
     assert r2.direct_calls == 60 - r2.compiles
     for k in ref:
         assert torch.equal(ref[k], a[k]) and torch.equal(ref[k], b[k]), k
+    # each artifact names the modules it traced with their sources' hashes: an edit of one (here a
+    # hash changed on disk) is a miss, compiled and saved again
+    import json
+
+    records = sorted(tmp_path.glob("*/*.json"))
+    sources = json.loads(records[0].read_text())
+    assert "vmc_torch.learners.ksom" in sources
+    records[0].write_text(json.dumps({**sources, "vmc_torch.learners.ksom": "0" * 64}))
+    edited = StepStore(str(tmp_path))
+    run(2, edited)
+    assert edited.saves == 1 and edited.loads == r2.compiles - 1
 
     # every file under one name: the 2-seed step loads, its guards (the state's shapes) fail for 3
     names = sorted(tmp_path.iterdir())
@@ -689,5 +700,5 @@ def test_fit_loads_its_steps_from_the_store_with_a_noise_stream(plant64, tmp_pat
         states.append(lr.state)
         graphs = counters["stats"]["unique_graphs"]
     assert graphs == 0, "the second fit traced its step again"
-    assert len(list(tmp_path.glob("*.bin"))) == lr.compiles and not list(tmp_path.glob("*.unloadable"))
+    assert len(list(tmp_path.glob("*/*.bin"))) == lr.compiles and not list(tmp_path.glob("*/unloadable"))
     assert all(torch.equal(states[0][k], states[1][k]) for k in states[0])

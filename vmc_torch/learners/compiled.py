@@ -32,9 +32,9 @@ not replayed: dynamo runs it every call.
 Across runs, a key's step is kept whole on disk (`StepStore`, torch's aot_compile): dynamo's
 bytecode and guards with inductor's kernels, so that a later run loads it (~0.3 s) instead of
 tracing it again (~5 s a graph for sc with a warm inductor cache, dynamo's tracing most of it); a
-loaded step checks its saved guards on its first call and is replayed as above. A key the store
-does not hold yet compiles without inductor's FX graph cache (aot_compile bundles the kernels), as
-on a cold cache.
+loaded step checks its saved guards on its first call and is replayed as above; it is kept for the
+sources of the modules its trace went through, so an edit of one of them is a miss. A miss
+compiles without inductor's FX graph cache (aot_compile bundles the kernels), as on a cold cache.
 """
 from __future__ import annotations
 
@@ -45,6 +45,7 @@ import gc
 import hashlib
 import importlib
 import inspect
+import json
 import logging
 import os
 import platform
@@ -102,7 +103,7 @@ DIRECT_CALLS = True
 PRECOMPILE_ENV = "VMC_TORCH_PRECOMPILE"
 PRECOMPILE_DEVICES = ("cpu",)
 RESTARTS = 3  # aot_compile tries again after dynamo restarts its analysis, up to this many times
-UNLOADABLE = ".unloadable"  # a saved step that did not load is kept under this suffix (StepStore.compile)
+UNLOADABLE = "unloadable"  # in a key's folder: its saved step did not load (StepStore.compile)
 
 
 def check_steps_per_call(value) -> int:
@@ -355,18 +356,20 @@ def _containers(obj) -> dict:
 
 
 class StepStore:
-    """Precompiled steps on disk, one file per (code, platform, learner, shape key, inputs): the
-    step traced and compiled once by torch's aot_compile (dynamo's bytecode, its guards, inductor's
-    kernels, in one artifact) and loaded by later runs instead of traced again.
+    """Precompiled steps on disk: the step traced and compiled once by torch's aot_compile (dynamo's
+    bytecode, its guards, inductor's kernels, in one artifact) and loaded by later runs instead of
+    traced again.
 
-    The file's name hashes what the graph may depend on that dynamo's saved guards leave out: the
-    source of this package (guards on globals and on functions are not saved), torch, python, the
-    CPU's vector ISA, the compiler's options, the learner's options and sizes, the shape key and
-    every input's shape, dtype and strides.  A loaded step checks its saved guards (the
-    learner's, the plant's and the arguments' attributes) on its first call; if one fails it is
-    compiled again and saved over the old file.  Only for learners and arguments whose classes are
-    this package's own (another class's code is not in the hash).  Any failure to save or load
-    falls back to the ordinary compile: a store changes no result."""
+    A key's folder is named by a hash of what the graph may depend on that dynamo's saved guards
+    leave out (guards on globals and on functions are not saved): torch, python, the CPU's vector
+    ISA, the compiler's options, the learner's class, options and sizes, the shape key and every
+    input's shape, dtype and strides.  In it each artifact is named by the source of the modules
+    whose code the trace went through (dynamo's record of them), and loads only where those modules
+    are what this process imported: an edit of another module keeps it, two versions of the code
+    keep one each.  A loaded step checks its saved guards (the learner's, the plant's and the
+    arguments' attributes) on its first call; if one fails it is compiled again and saved over.
+    Only for learners and arguments whose classes are this package's own, torch's or builtins.  Any
+    failure to save or load falls back to the ordinary compile: a store changes no result."""
 
     def __init__(self, directory):
         self.directory = directory
@@ -389,12 +392,12 @@ class StepStore:
         return cls(setting)
 
     def path(self, step: Callable, key, args, kwargs, options: dict) -> Optional[str]:
-        """The file of this step's graph under `key`, or None where its code is not all ours."""
+        """The folder of this step's artifacts under `key`, or None where its code is not all ours."""
         owner = step.__self__
         if not all(_ours(x) for x in (owner, *args, *kwargs.values()) if not isinstance(x, torch.Tensor)):
             return None
         described = [
-            _package_hash(), torch.__version__, sys.version, platform.machine(),
+            torch.__version__, sys.version, platform.machine(),
             torch.backends.cpu.get_cpu_capability(), sorted(options.items()),
             f"{type(owner).__module__}.{type(owner).__qualname__}.{step.__name__}", key,
             [(k, repr(getattr(owner, k, None))) for k in OWNER_FIELDS],
@@ -402,18 +405,23 @@ class StepStore:
             [_meta(a) for a in args], sorted((k, _meta(v)) for k, v in kwargs.items()),
         ]
         digest = hashlib.sha256(repr(described).encode()).hexdigest()[:32]
-        return os.path.join(self.directory, f"{type(owner).__name__}-{digest}.bin")
+        return os.path.join(self.directory, f"{type(owner).__name__}-{digest}")
 
-    def load(self, path: str) -> Optional[Callable]:
-        """The precompiled step saved at `path`, or None (no file, or one this torch cannot load)."""
-        try:
-            with open(path, "rb") as f:
-                return torch.compiler.load_compiled_function(f)
-        except Exception:  # missing, truncated, or from another torch: compile it again
-            return None
+    def load(self, folder: str) -> Optional[Callable]:
+        """The step saved in `folder` for the modules as this process has them, or None (none, or
+        one this torch cannot load)."""
+        for record in sorted(Path(folder).glob("*.json")) if os.path.isdir(folder) else []:
+            try:
+                sources = json.loads(record.read_text())
+                if all(_module_digest(m) == h for m, h in sources.items()):
+                    with open(record.with_suffix(".bin"), "rb") as f:
+                        return torch.compiler.load_compiled_function(f)
+            except Exception:  # truncated, or from another torch: compile it again
+                return None
+        return None
 
-    def compile(self, step: Callable, args, kwargs, options: dict, path: str) -> Callable:
-        """aot_compile the step (unbound: the learner is its first argument) and save it at `path`."""
+    def compile(self, step: Callable, args, kwargs, options: dict, folder: str) -> Callable:
+        """aot_compile the step (unbound: the learner is its first argument) and save it in `folder`."""
         from torch._dynamo.exc import RestartAnalysis
 
         fn = torch.compile(step.__func__, fullgraph=True, dynamic=False, backend="inductor", options=options)
@@ -425,22 +433,46 @@ class StepStore:
                 if attempt == RESTARTS:
                     raise
         try:
-            os.makedirs(self.directory, exist_ok=True)
-            compiled.save_compiled_function(path)
+            sources = {s.module: _digest(s.content) for s in compiled.source_info().inlined_sources}
+            name = _digest(repr(sorted(sources.items())))[:32]
+            os.makedirs(folder, exist_ok=True)
+            compiled.save_compiled_function(os.path.join(folder, name + ".bin"))
+            _atomic_write(os.path.join(folder, name + ".json"), json.dumps(sources, sort_keys=True))
         except Exception as err:  # a read-only or full disk: this run still has its compiled step
-            _warn(f"compile: the compiled step was not saved to {path} ({type(err).__name__}: {err})")
+            _warn(f"compile: the compiled step was not saved in {folder} ({type(err).__name__}: {err})")
             return compiled
-        if self.load(path) is None:  # saved, but not in a form that loads (an attribute its guards cannot pickle):
-            os.replace(path, path + UNLOADABLE)  # later runs compile this key as without a store
-            _warn(f"compile: the compiled step does not load once saved ({path}); later runs trace it as before")
+        if self.load(folder) is None:  # saved, but not in a form that loads (an attribute its guards cannot pickle):
+            Path(folder, UNLOADABLE).touch()  # later runs compile this key as without a store
+            _warn(f"compile: the compiled step does not load once saved ({folder}); later runs trace it as before")
         else:
             self.saves += 1
         return compiled
 
     @staticmethod
-    def unloadable(path: str) -> bool:
+    def unloadable(folder: str) -> bool:
         """Whether an earlier run found this key's saved step unloadable (`compile`)."""
-        return os.path.exists(path + UNLOADABLE)
+        return os.path.exists(os.path.join(folder, UNLOADABLE))
+
+
+def _digest(text: str) -> str:
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+@functools.lru_cache(maxsize=None)
+def _module_digest(name: str) -> Optional[str]:
+    """sha256 of the source of module `name` as imported in this process (None: not imported)."""
+    module = sys.modules.get(name)
+    try:
+        return None if module is None else _digest(inspect.getsource(module))
+    except (OSError, TypeError):
+        return None
+
+
+def _atomic_write(path: str, text: str) -> None:
+    tmp = f"{path}.{os.getpid()}.tmp"
+    with open(tmp, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
 
 
 # what of the learner names its step's file (with the shape key and the state's shapes): its
@@ -457,17 +489,6 @@ def _ours(obj, depth: int = 2) -> bool:
     if depth == 0 or not hasattr(obj, "__dict__") or module == "builtins":
         return True
     return all(_ours(v, depth - 1) for v in vars(obj).values() if not isinstance(v, torch.Tensor))
-
-
-@functools.lru_cache(maxsize=1)
-def _package_hash() -> str:
-    """sha256 of every .py file of this package (names and contents)."""
-    root = Path(__file__).resolve().parents[1]
-    h = hashlib.sha256()
-    for f in sorted(root.rglob("*.py")):
-        h.update(str(f.relative_to(root)).encode())
-        h.update(f.read_bytes())
-    return h.hexdigest()
 
 
 def _meta(x):
@@ -624,16 +645,16 @@ class StepRunner:
     def _from_store(self, key, args, kwargs) -> Optional[Dict[str, torch.Tensor]]:
         """The first call of `key` through the store: its saved step where one loads and its guards
         pass, else compiled by aot_compile and saved; None where neither works (dynamo's path then)."""
-        path = self.store.path(self.eager, key, args, kwargs, self._options)
-        if path is None or self.store.unloadable(path):
+        folder = self.store.path(self.eager, key, args, kwargs, self._options)
+        if folder is None or self.store.unloadable(folder):
             return None
         owner = self.eager.__self__
-        fn = self.store.load(path)
+        fn = self.store.load(folder)
         if fn is not None and _guards_pass(fn, owner, args, kwargs):
             self.store.loads += 1
         else:
             try:
-                fn = self.store.compile(self.eager, args, kwargs, self._options, path)
+                fn = self.store.compile(self.eager, args, kwargs, self._options, folder)
             except Exception as err:  # aot_compile cannot take this step: compile it as before
                 self._log(f"compile: the step could not be precompiled ({type(err).__name__}: "
                           f"{str(err).strip().splitlines()[0] if str(err).strip() else ''}); compiling it in this run only")
