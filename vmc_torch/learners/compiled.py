@@ -185,6 +185,11 @@ def _configure() -> None:
             setattr(dconf, name, RECOMPILE_LIMIT)
 
 
+def inductor_options(device) -> dict:
+    """This package's inductor options for `device` (compile_function's and the step store's)."""
+    return {**INDUCTOR_OPTIONS, **(CPU_OPTIONS if torch.device(device).type == "cpu" else {})}
+
+
 def compile_function(fn: Callable, device, fallback: str, log=None, backend: str = "inductor",
                      capture: bool = False) -> Optional[Callable]:
     """fn through torch.compile(fullgraph=True, dynamic=False) with this package's inductor options,
@@ -197,7 +202,7 @@ def compile_function(fn: Callable, device, fallback: str, log=None, backend: str
         if why is not None:
             (log or _warn)(f"compile=true: {why}; {fallback}")
             return None
-        options = {**INDUCTOR_OPTIONS, **(CPU_OPTIONS if torch.device(device).type == "cpu" else {})}
+        options = inductor_options(device)
     _configure()
     if capture:
         backend, options = GraphCapture.around(backend, options), None
@@ -550,7 +555,7 @@ class StepRunner:
                     self.store = precompile
                 elif self.direct is not None and precompile is not False:
                     self.store = StepStore.default(device)
-                self._options = {**INDUCTOR_OPTIONS, **(CPU_OPTIONS if torch.device(device).type == "cpu" else {})}
+                self._options = inductor_options(device)
         self._log = log or _warn
 
     @property
@@ -629,8 +634,8 @@ class StepRunner:
         except Exception as err:  # the backend failed to build: no state was touched yet
             if not _compile_failure(err):
                 raise
-            self._log(f"compile=true: torch.compile failed ({type(err).__name__}: "
-                      f"{str(err).strip().splitlines()[0] if str(err).strip() else ''}); training runs the eager step")
+            self._log(f"compile=true: torch.compile failed ({type(err).__name__}: {_first_line(err)}); "
+                      "training runs the eager step")
             self.compiled = False
             self.fn = self.eager
             return self.eager(*args, **kwargs)
@@ -640,7 +645,6 @@ class StepRunner:
         if self._freeze is not None:  # what the compile keeps: out of the collector's later walks
             self._freeze()
         return out
-
 
     def _from_store(self, key, args, kwargs) -> Optional[Dict[str, torch.Tensor]]:
         """The first call of `key` through the store: its saved step where one loads and its guards
@@ -656,8 +660,8 @@ class StepRunner:
             try:
                 fn = self.store.compile(self.eager, args, kwargs, self._options, folder)
             except Exception as err:  # aot_compile cannot take this step: compile it as before
-                self._log(f"compile: the step could not be precompiled ({type(err).__name__}: "
-                          f"{str(err).strip().splitlines()[0] if str(err).strip() else ''}); compiling it in this run only")
+                self._log(f"compile: the step could not be precompiled ({type(err).__name__}: {_first_line(err)}); "
+                          "compiling it in this run only")
                 self.store = None
                 return None
         self._precompiled[key] = _capturing(fn)
@@ -689,6 +693,12 @@ def _capturing(fn):
 
     scope[name] = call
     return fn
+
+
+def _first_line(err: Exception) -> str:
+    """The first line of an error's message ('' where it has none)."""
+    text = str(err).strip()
+    return text.splitlines()[0] if text else ""
 
 
 def _compile_failure(err: Exception) -> bool:
