@@ -6,6 +6,8 @@ graph, run by aten) checks every learner in seconds; inductor (C++ codegen, ~60 
 a cold cache on a 2-core CPU, seconds once inductor's FX graph cache holds it) runs for sc, whose
 graph holds sc_paper's and the plant's, through Learner.fit(compile=True) as training does.
 """
+import os
+
 import pytest
 import torch
 
@@ -632,7 +634,7 @@ def test_a_precompiled_step_loads_and_trains_bit_for_bit(plant64, tmp_path):
     bit. A file whose saved guards fail (here: saved for 2 seeds, called with 3) is compiled again."""
     from torch._dynamo.utils import counters
 
-    from vmc_torch.learners.compiled import StepStore
+    from vmc_torch.learners.compiled import KEEP_VERSIONS, StepStore
 
     def run(S, store):
         lr, up, U, TH, st = _setup(plant64, "ksom", S=S, n=60)
@@ -649,9 +651,12 @@ def test_a_precompiled_step_loads_and_trains_bit_for_bit(plant64, tmp_path):
     assert (first.saves, first.loads) == (r1.compiles, 0)
     torch._dynamo.reset()
     counters.clear()
+    for record in tmp_path.glob("*/*.json"):
+        os.utime(record, (0, 0))
     second = StepStore(str(tmp_path))
     b, r2 = run(2, second)
     assert (second.loads, second.saves) == (r2.compiles, 0) and counters["stats"]["unique_graphs"] == 0
+    assert all(r.stat().st_mtime > 0 for r in tmp_path.glob("*/*.json")), "a load marks its artifact used"
     assert r2.direct_calls == 60 - r2.compiles
     for k in ref:
         assert torch.equal(ref[k], a[k]) and torch.equal(ref[k], b[k]), k
@@ -663,9 +668,21 @@ def test_a_precompiled_step_loads_and_trains_bit_for_bit(plant64, tmp_path):
     sources = json.loads(records[0].read_text())
     assert "vmc_torch.learners.ksom" in sources
     records[0].write_text(json.dumps({**sources, "vmc_torch.learners.ksom": "0" * 64}))
+    stale = [records[0].parent / f"{'0' * 31}{i}" for i in range(KEEP_VERSIONS)]  # older versions' artifacts
+    for i, name in enumerate(stale):
+        name.with_suffix(".json").write_text(json.dumps({"vmc_torch.learners.ksom": "1" * 64}))
+        name.with_suffix(".bin").write_bytes(b"")
+        os.utime(name.with_suffix(".json"), (i + 1, i + 1))
     edited = StepStore(str(tmp_path))
     run(2, edited)
     assert edited.saves == 1 and edited.loads == r2.compiles - 1
+    # saved over the edited record (same sources, same name): it and the 3 newest stale ones are kept
+    kept = sorted(p.stem for p in records[0].parent.glob("*.json"))
+    assert kept == sorted([records[0].stem] + [x.name for x in stale[1:]]), kept
+    assert not stale[0].with_suffix(".bin").exists()
+    # a record that does not parse (being written, say) hides none of the others
+    (records[0].parent / ("0" * 30 + ".json")).write_text("{")
+    assert edited.load(str(records[0].parent)) is not None
 
     # every file under one name: the 2-seed step loads, its guards (the state's shapes) fail for 3
     names = sorted(tmp_path.iterdir())

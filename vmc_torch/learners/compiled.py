@@ -104,6 +104,7 @@ PRECOMPILE_ENV = "VMC_TORCH_PRECOMPILE"
 PRECOMPILE_DEVICES = ("cpu",)
 RESTARTS = 3  # aot_compile tries again after dynamo restarts its analysis, up to this many times
 UNLOADABLE = "unloadable"  # in a key's folder: its saved step did not load (StepStore.compile)
+KEEP_VERSIONS = 4  # artifacts a key's folder keeps (one per version of the traced sources): the least recently used go
 
 
 def check_steps_per_call(value) -> int:
@@ -373,6 +374,7 @@ class StepStore:
     are what this process imported: an edit of another module keeps it, two versions of the code
     keep one each.  A loaded step checks its saved guards (the learner's, the plant's and the
     arguments' attributes) on its first call; if one fails it is compiled again and saved over.
+    A folder keeps its KEEP_VERSIONS most recently used artifacts (`prune`, after each save).
     Only for learners and arguments whose classes are this package's own, torch's or builtins.  Any
     failure to save or load falls back to the ordinary compile: a store changes no result."""
 
@@ -418,12 +420,30 @@ class StepStore:
         for record in sorted(Path(folder).glob("*.json")) if os.path.isdir(folder) else []:
             try:
                 sources = json.loads(record.read_text())
-                if all(_module_digest(m) == h for m, h in sources.items()):
-                    with open(record.with_suffix(".bin"), "rb") as f:
-                        return torch.compiler.load_compiled_function(f)
+            except (OSError, ValueError):  # being written, or removed by another run's prune: the others may match
+                continue
+            if not all(_module_digest(m) == h for m, h in sources.items()):
+                continue
+            try:
+                with open(record.with_suffix(".bin"), "rb") as f:
+                    compiled = torch.compiler.load_compiled_function(f)
             except Exception:  # truncated, or from another torch: compile it again
                 return None
+            with contextlib.suppress(OSError):  # its last use, which `prune` keeps by (a read-only store: none)
+                os.utime(record)
+            return compiled
         return None
+
+    @staticmethod
+    def prune(folder: str, keep: int = KEEP_VERSIONS) -> int:
+        """Remove all but the `keep` most recently used artifacts of `folder` (each edit of a traced
+        module saves a new one) -> how many were removed."""
+        records = sorted(Path(folder).glob("*.json"), key=_last_used, reverse=True)
+        for record in records[keep:]:
+            for path in (record.with_suffix(".bin"), record):
+                with contextlib.suppress(OSError):
+                    path.unlink()
+        return max(0, len(records) - keep)
 
     def compile(self, step: Callable, args, kwargs, options: dict, folder: str) -> Callable:
         """aot_compile the step (unbound: the learner is its first argument) and save it in `folder`."""
@@ -451,12 +471,20 @@ class StepStore:
             _warn(f"compile: the compiled step does not load once saved ({folder}); later runs trace it as before")
         else:
             self.saves += 1
+            self.prune(folder)
         return compiled
 
     @staticmethod
     def unloadable(folder: str) -> bool:
         """Whether an earlier run found this key's saved step unloadable (`compile`)."""
         return os.path.exists(os.path.join(folder, UNLOADABLE))
+
+
+def _last_used(record: Path) -> float:
+    try:
+        return record.stat().st_mtime
+    except OSError:  # removed meanwhile by another run
+        return 0.0
 
 
 def _digest(text: str) -> str:
