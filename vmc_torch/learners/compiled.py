@@ -411,8 +411,7 @@ class StepStore:
             sorted((k, _meta(v)) for k, v in owner.state.items()),
             [_meta(a) for a in args], sorted((k, _meta(v)) for k, v in kwargs.items()),
         ]
-        digest = hashlib.sha256(repr(described).encode()).hexdigest()[:32]
-        return os.path.join(self.directory, f"{type(owner).__name__}-{digest}")
+        return os.path.join(self.directory, f"{type(owner).__name__}-{_digest(repr(described))[:32]}")
 
     def load(self, folder: str) -> Optional[Callable]:
         """The step saved in `folder` for the modules as this process has them, or None (none, or
