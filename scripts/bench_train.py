@@ -6,7 +6,8 @@ through the library (vmc_torch.pipeline.train), written as one Markdown table wi
     PYTHONPATH=. python scripts/bench_train.py --eval                # + evaluation: sc, 20 seeds, isolated 20,000 x 3 x 5 and the ellipse
 
 A step trains every seed on one sample: steps/s = n_train / train_seconds, seed-steps/s = S x
-that.  compile_seconds (torch.compile's, cached across runs by inductor's FX graph cache) are
+that; "x one seed": train_seconds (min) over the same learner's at one seed, on the same device
+and compile setting.  compile_seconds (torch.compile's, cached across runs by inductor's FX graph cache) are
 apart from train_seconds.  Every configuration runs --repeat times in this one invocation, so
 the rows compare under the same load; the table gives min and median.  On a GPU (cuda in
 --devices) 1,000 seeds are added, timings are synchronised (pipeline.train) and every step runs
@@ -106,10 +107,13 @@ def main(argv=None) -> None:
         eval_line = time_evaluation(devices[-1], args.n_train, args.eval_test, args.workers)
         print(eval_line, file=sys.stderr)
     table = ["| device | learner | n_seeds | compile | train_seconds min | median | steps/s | seed-steps/s | "
-             "compile_seconds |", "|---|---|---|---|---|---|---|---|---|"]
+             "us a seed-sample | x one seed | compile_seconds |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    one_seed = {(dev, name, comp): lo for dev, name, S, comp, lo, *_ in rows if S == 1}
     for dev, name, S, comp, lo, med, cs, k in rows:
+        base = one_seed.get((dev, name, comp))  # the same learner, device and compile at one seed
+        ratio = f"{lo / base:.2f}" if base else ""
         table.append(f"| {dev} | {name} | {S} | {comp} | {lo:.2f} | {med:.2f} | {args.n_train / lo:,.0f} | "
-                     f"{S * args.n_train / lo:,.0f} | {cs:.1f} |")
+                     f"{S * args.n_train / lo:,.0f} | {1e6 * lo / (S * args.n_train):.1f} | {ratio} | {cs:.1f} |")
     text = (f"# Training throughput\n\n`PYTHONPATH=. python scripts/bench_train.py {' '.join(argv or sys.argv[1:])}`"
             f" ({started}); n_train = {args.n_train:,} samples per seed, {args.repeat} run(s) per row "
             f"(min / median of train_seconds), workers = {args.workers} (0: one process per core for more "
