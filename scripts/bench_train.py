@@ -5,15 +5,15 @@ through the library (vmc_torch.pipeline.train), written as one Markdown table wi
     PYTHONPATH=. python scripts/bench_train.py --n-train 5000 --seeds 1,20 --learners sc
     PYTHONPATH=. python scripts/bench_train.py --eval                # + evaluation: sc, 20 seeds, isolated 20,000 x 3 x 5 and the ellipse
 
-A step trains every seed on one sample: steps/s = n_train / train_seconds, seed-steps/s = S x
-that; "x one seed": train_seconds (min) over the same learner's at one seed, on the same device
-and compile setting.  compile_seconds (torch.compile's, cached across runs by inductor's FX graph cache) are
-apart from train_seconds.  Every configuration runs --repeat times in this one invocation, so
-the rows compare under the same load; the table gives min and median.  On a GPU (cuda in
---devices) 1,000 seeds are added, timings are synchronised (pipeline.train) and every step runs
-under torch.cuda.set_sync_debug_mode("error") (a host sync inside a step fails the run).  It starts
-as the entry points do, with their allocator setting (vmc_torch.malloc; VMC_TORCH_MALLOC=default:
-without), and the machine line says which.
+A step trains every seed on one sample: steps/s = n_train / train_seconds, seed-steps/s = S x that;
+"x one seed": train_seconds (min) over the same learner's at one seed, on the same device and
+compile setting.  compile_seconds (torch.compile's; kept across runs by the step store, or by
+inductor's FX graph cache where the store is off) are apart from train_seconds.  Every configuration
+runs --repeat times in this one invocation, so the rows compare under the same load; the table gives
+min and median.  On a GPU (cuda in --devices) 1,000 seeds are added, timings are synchronised
+(pipeline.train) and every step runs under torch.cuda.set_sync_debug_mode("error") (a host sync
+inside a step fails the run).  It starts as the entry points do, with their allocator setting
+(vmc_torch.malloc; VMC_TORCH_MALLOC=default: without), and the machine line says which.
 """
 from __future__ import annotations
 

@@ -586,8 +586,6 @@ def test_compiled_isolated_evaluation_matches_eager(plant64):
 def test_step_store_default_follows_its_environment_variable(monkeypatch, tmp_path):
     """VMC_TORCH_PRECOMPILE: 0 / off turns the store off, a path is its directory, unset or 1 is
     inductor's cache directory; never on a device it was not measured on."""
-    import os
-
     from vmc_torch.learners.compiled import PRECOMPILE_ENV, StepStore
 
     for off in ("0", "off", "false"):
