@@ -186,3 +186,18 @@ def test_prismatic_and_tilted_axis(tmp_path):
     torch._dynamo.reset()
     compiled = torch.compile(r.position, fullgraph=True, backend="aot_eager")(th)
     assert (compiled - r.position(th)).abs().max() <= 1e-15
+
+
+def test_unknown_urdf_tags_are_one_warning(tmp_path, caplog, capfd):
+    # a URDF with simulator-only tags the parser does not model: one logged line naming them, no stderr
+    text = TINY.read_bytes().replace(b'<link name="link1"/>',
+                                     b'<link name="link1"><contact><lateral_friction value="1"/></contact><sensor_mount/></link>')
+    text = text.replace(b'<link name="link2"/>', b'<link name="link2"><contact/></link>')
+    path = tmp_path / "tags.urdf"
+    path.write_bytes(text)
+    with caplog.at_level("WARNING", logger="vmc_torch.robot"):
+        r = Robot.from_urdf(path, end_link="tip", dtype=torch.float64)
+    assert r.n_learned == 3
+    assert capfd.readouterr().err == ""
+    lines = [rec.getMessage() for rec in caplog.records if rec.name == "vmc_torch.robot"]
+    assert len(lines) == 1 and "3 elements" in lines[0] and "contact x2" in lines[0] and "sensor_mount" in lines[0], lines

@@ -14,9 +14,14 @@ Jacobians [..., 3, n_learned]. Any leading batch shape, float32/float64, any dev
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
+import io
+import logging
 import math
+import re
+import sys
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -61,6 +66,35 @@ class _Tensors:
             t = getattr(self, f.name)
             out[f.name] = t.to(device=device, dtype=dtype if f.name in self._FLOAT else None)
         return _Tensors(**out)
+
+
+_UNKNOWN = re.compile(r'Unknown (tag|attribute) "([^"]+)"')
+log = logging.getLogger(__name__)
+
+
+@contextlib.contextmanager
+def _parser_messages(path):
+    """Catch what the URDF parser writes to stderr while loading `path`: its "Unknown tag" and
+    "Unknown attribute" lines (tags pytorch-kinematics does not model, e.g. Gazebo or MoveIt ones)
+    become one logged warning naming them; any other line is passed on as it was."""
+    caught = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(caught):
+            yield
+    finally:
+        unknown, other = {}, []
+        for line in caught.getvalue().splitlines():
+            m = _UNKNOWN.search(line)
+            if m:
+                unknown[m.group(2)] = unknown.get(m.group(2), 0) + 1
+            elif line.strip():
+                other.append(line)
+        if other:
+            sys.stderr.write("\n".join(other) + "\n")
+        if unknown:
+            names = ", ".join(f"{k} x{n}" if n > 1 else k for k, n in sorted(unknown.items()))
+            log.warning("URDF %s: %d elements the parser does not model, ignored (%s)",
+                        path.name, sum(unknown.values()), names)
 
 
 def _one_line(e: BaseException) -> str:
@@ -197,7 +231,8 @@ class Robot:
         except OSError as e:
             raise RobotError(f"cannot read URDF {path}: {e.strerror or _one_line(e)}") from None
         try:
-            chain = pk.build_serial_chain_from_urdf(data, end_link)
+            with _parser_messages(path):
+                chain = pk.build_serial_chain_from_urdf(data, end_link)
         except KeyError:
             try:
                 links = pk.build_chain_from_urdf(data).get_link_names()
