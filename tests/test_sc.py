@@ -886,27 +886,6 @@ def test_bad_stall_options_raise_config_error(option, value):
 
 
 # ------------------------------------------------------------------------------------ issue 13 options
-def test_fine_jacobian_is_least_squares_of_the_fine_pairs_only():
-    """fine_jacobian: A_f = Q_f R_f^-1 over the fine pairs alone (forgetting forget_fine per call),
-    while A keeps both pairs; coarse_pairs=False: A learns from the fine pair alone."""
-    for coarse_pairs in (True, False):
-        lr = RedundantSOM(1, 10, lattice=[2, 2, 2], **SCHED, capacity=2, dtype=F64,
-                          **{**BARE, "forget": 0.9, "ridge": 1e-9, "fine_jacobian": True, "forget_fine": 0.8,
-                             "coarse_pairs": coarse_pairs})
-        g = torch.Generator().manual_seed(3)
-        bank = _hand_bank(lr, g)
-        bank.update(Af=bank["A"].clone(), Rf=bank["R"].clone(), Qf=bank["Q"].clone())
-        A0 = _np(bank["A"][0, 0]).copy()
-        A_true = torch.randn(6, 4, generator=g, dtype=F64)
-        log = []
-        _feed(lr, bank, A_true, 6, g, log)  # logs the coarse pair too (lr.anchor): drop it below
-        fine_only = [p[:1] for p in log]
-        np.testing.assert_allclose(_np(bank["Af"][0, 0]), _wls(A0, lr.ridge, 0.8, fine_only), rtol=0, atol=1e-9)
-        main = log if coarse_pairs else fine_only
-        np.testing.assert_allclose(_np(bank["A"][0, 0]), _wls(A0, lr.ridge, 0.9, main), rtol=0, atol=1e-9)
-        assert float(bank["pairs"][0, 0]) == 6 * len(main[0])
-
-
 def test_branch_anchor_moves_to_the_nearest_anchor_of_the_same_branch():
     """2x2x2 lattice, one seed: the winner (neuron 0) has one sub-cluster with its anchor 0.3 from u;
     neighbour 1 holds the same branch (theta 0.05 away) with its anchor 0.1 from u, neighbour 2 another
@@ -1090,7 +1069,7 @@ def test_quadratic_training_and_landing_jacobian_in_the_reach(plant):
 
 
 @pytest.mark.parametrize("over", [dict(ridge_quad=0.0), dict(quadratic=True, jacobian="eq26"),
-                                  dict(quadratic=True, anchor=False), dict(quadratic=True, fine_jacobian=True),
+                                  dict(quadratic=True, anchor=False),
                                   dict(quadratic=True, branch_anchor=0.3), dict(fine_point="x")])
 def test_quadratic_bad_combinations_raise_config_error(over):
     with pytest.raises(ConfigError, match="model.(ridge_quad|quadratic|fine_point)"):

@@ -130,6 +130,9 @@ class Learner:
 
     name = "base"
     Options = SOMOptions
+    # options measured and not kept (results/history.md): name -> the value whose behaviour stayed.
+    # A checkpoint that stored one loads when it holds that value and is refused otherwise.
+    REMOVED_OPTIONS: Dict[str, object] = {}
     model_based = False  # True: plans with the plant's model (set_model), trains on no data
 
     def __init__(self, n_seeds: int, n_train: int, n_joints: int = 6, device="cpu", dtype=torch.float32,

@@ -137,8 +137,6 @@ class SCOptions(SubclusterOptions):
     ridge_quad: float = 1.0  # ... RLS ridge on its quadratic coefficients (features scaled by QUAD_SCALE)
     fine_point: str = field(default="landing", metadata=TEST_TIME)  # ... where Eq. (28)'s first fine step (and the training fine move) takes its Jacobian: anchor | landing | midpoint
     coarse_pairs: bool = True  # RLS: A also learns from the coarse pair (anchor -> landing), not only the fine one
-    fine_jacobian: bool = False  # a second RLS Jacobian A_f per sub-cluster from the fine pairs only, for the fine steps
-    forget_fine: float = 0.0  # ... its forgetting factor (0: forget)
     track_error: float = 0.2  # rate of each sub-cluster's running mean coarse image error on training targets (0: off)
     online_anchor_eta: float = 0.5  # online learning: anchors learn the plant's bias from coarse errors (0: off)
     online_anchor_sigma: float = 1.5  # ... over the lattice neighbours, exp(-d^2 / sigma^2)
@@ -163,20 +161,15 @@ class SCOptions(SubclusterOptions):
             raise ConfigError(f"model.jacobian {self.jacobian!r} not supported. Available: {', '.join(JACOBIAN_RULES)}")
         if not 0 < self.forget <= 1:
             raise ConfigError(f"model.forget must be in (0, 1], got {self.forget}")
-        if not 0 <= self.forget_fine <= 1:
-            raise ConfigError(f"model.forget_fine must be in [0, 1] (0: model.forget), got {self.forget_fine}")
         if not self.ridge > 0:
             raise ConfigError(f"model.ridge must be > 0, got {self.ridge}")
         if self.fine_point not in FINE_POINTS:
             raise ConfigError(f"model.fine_point {self.fine_point!r} not supported. Available: {', '.join(FINE_POINTS)}")
         if not self.ridge_quad > 0:
             raise ConfigError(f"model.ridge_quad must be > 0, got {self.ridge_quad}")
-        if self.quadratic and (self.jacobian != "rls" or not self.anchor or self.fine_jacobian or self.branch_anchor > 0):
-            raise ConfigError(f"model.quadratic needs model.jacobian=rls, model.anchor=true, model.fine_jacobian=false "
-                              f"and model.branch_anchor=0, got {self.jacobian}, {self.anchor}, {self.fine_jacobian}, "
-                              f"{self.branch_anchor}")
-        if self.fine_jacobian and self.jacobian != "rls":
-            raise ConfigError("model.fine_jacobian needs model.jacobian=rls")
+        if self.quadratic and (self.jacobian != "rls" or not self.anchor or self.branch_anchor > 0):
+            raise ConfigError(f"model.quadratic needs model.jacobian=rls, model.anchor=true and model.branch_anchor=0, "
+                              f"got {self.jacobian}, {self.anchor}, {self.branch_anchor}")
         check_explore(self.explore)
         if self.min_moves < 0 or self.backtracks < 0:
             raise ConfigError(f"model.min_moves and model.backtracks must be >= 0, got {self.min_moves}, {self.backtracks}")
@@ -208,16 +201,14 @@ class RedundantSOM(Explores, SubclusterSOM):
 
     name = "sc"
     Options = SCOptions
+    REMOVED_OPTIONS = {"fine_jacobian": False, "forget_fine": 0.0}
     BANK = ("theta", "A", "v", "R", "Q", "pairs")
-    FINE_BANK = ("Af", "Rf", "Qf")  # fine_jacobian: the fine steps' own RLS Jacobian and statistics
     QUAD_BANK = ("M",)  # quadratic: the second-order model
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
         self.n_features = 14 if self.quadratic else 4  # F: the RLS regresses dtheta on F features
         self.E = quad_index(self.device, self.dtype)
-        if self.fine_jacobian:
-            self.BANK = type(self).BANK + self.FINE_BANK
         if self.quadratic:
             self.BANK = self.BANK + self.QUAD_BANK
         if self.track_error > 0:
@@ -249,8 +240,6 @@ class RedundantSOM(Explores, SubclusterSOM):
         return {**super().state_shapes(), "v": (S, L, None, 4), "R": (S, L, None, F, F),
                 "Q": (S, L, None, n, F), "pairs": (S, L, None),
                 **({"M": (S, L, None, n, F)} if self.quadratic else {}),
-                **({"Af": (S, L, None, n, 4), "Rf": (S, L, None, 4, 4), "Qf": (S, L, None, n, 4)}
-                   if self.fine_jacobian else {}),
                 **({"err": (S, L, None)} if self.track_error > 0 else {})}
 
     def load_state_dict(self, state, copy: bool = True) -> None:
@@ -266,8 +255,6 @@ class RedundantSOM(Explores, SubclusterSOM):
         self.state.update(v=z(4), R=self._ridge_eye(S, L, C, n=F), Q=z(n, F), pairs=z())
         if self.quadratic:
             self.state.update(M=z(n, F))
-        if self.fine_jacobian:
-            self.state.update(Af=z(n, 4), Rf=self._ridge_eye(S, L, C), Qf=z(n, 4))
         if self.track_error > 0:
             self.state.update(err=z())
 
@@ -287,8 +274,6 @@ class RedundantSOM(Explores, SubclusterSOM):
         super().grow(capacity)
         if self.capacity > old:  # a padded slot's R is the ridge, so it stays invertible
             self.state["R"][:, :, old:] = self._ridge_eye(1, 1, 1, n=self.n_features)
-            if self.fine_jacobian:
-                self.state["Rf"][:, :, old:] = self._ridge_eye(1, 1, 1)
 
     # ------------------------------------------------------------------ training hooks
     def new_subclusters(self, bank, new, mu, beta, N, u_t, theta_t, pack) -> None:
@@ -305,10 +290,6 @@ class RedundantSOM(Explores, SubclusterSOM):
         # product; a batched GEMM over the window was ~7 % of a compiled 10-seed step)
         bank["Q"] = torch.where(m.unsqueeze(-1), M0 * self._ridge_diag(self.n_features), bank["Q"])
         bank["pairs"] = torch.where(new, torch.zeros_like(bank["pairs"]), bank["pairs"])
-        if self.fine_jacobian:  # A_f starts as A
-            bank["Af"] = torch.where(m.unsqueeze(-1), bank["A"], bank["Af"])
-            bank["Rf"] = torch.where(m.unsqueeze(-1), R0, bank["Rf"])
-            bank["Qf"] = torch.where(m.unsqueeze(-1), bank["A"] * self._ridge_diag(), bank["Qf"])
 
     def after_clustering(self, bank, h_sub, live, plant: UnitPlant, pack, beta):
         """Re-observe every centre Eq. (22) moved: one robot move each (-> moves [S])."""
@@ -382,8 +363,6 @@ class RedundantSOM(Explores, SubclusterSOM):
             return
         # the displacement pairs of this step's moves: coarse (from the anchor) and fine
         pairs = [(theta1 - theta0, v1 - v0)]
-        if self.fine_jacobian:
-            self._rls(bank, live, "Af", "Rf", "Qf", pairs, self.forget_fine or self.forget)
         if self.anchor and self.coarse_pairs:
             pairs.append((theta0 - bank["theta"], v0 - bank["v"]))
         self._rls(bank, live, "A", "R", "Q", pairs, self.forget)
@@ -513,8 +492,7 @@ class RedundantSOM(Explores, SubclusterSOM):
             inside = mask & (theta0.abs() <= 1).all(-1)
             mask = torch.where(inside.any(-1, keepdim=True), inside, mask)
             theta0 = th + self.limit_scaled(th, offset)
-        A_fine = self.gather_neuron("Af", mu) if self.fine_jacobian else A  # the map of the fine steps
-        return Candidates(th, theta0, A_fine, mask, cond, theta_current), mu
+        return Candidates(th, theta0, A, mask, cond, theta_current), mu
 
     def query(self, u: torch.Tensor, criterion="la", theta_current=None):
         """Eq. (27), with branch_anchor > 0 moved to the nearest anchor of the chosen branch (see
@@ -577,6 +555,6 @@ class RedundantSOM(Explores, SubclusterSOM):
         found = same.any(-1)
         theta_b = torch.gather(theta0, 2, best[..., None, None].expand(S, T, 1, theta0.shape[-1])).squeeze(2)
         jb, gb = j.gather(2, best.unsqueeze(-1)).squeeze(-1), g.gather(2, best.unsqueeze(-1)).squeeze(-1)
-        A_b = self.state["Af" if self.fine_jacobian else "A"][self.seeds.view(-1, 1), gb, jb]
+        A_b = self.state["A"][self.seeds.view(-1, 1), gb, jb]
         return (torch.where(found.unsqueeze(-1), theta_b, theta_ref),
                 torch.where(found[..., None, None], A_b, A_ref))
