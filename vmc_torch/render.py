@@ -440,3 +440,48 @@ class RenderedUnitPlant(UnitPlant):
         """Move and look: theta_unit [..., n] -> (u_unit [..., 4], NaN where unseen; x [..., 3] m)."""
         u, x, _ = self.plant.look(self.norm.theta_from_unit(theta_unit))
         return self.norm.u_to_unit(u), x
+
+
+# ---------------------------------------------------------------------------------------------
+# the arms of the independent check, and the check itself
+# ---------------------------------------------------------------------------------------------
+# robot configs; the LED 3 cm beyond the PowerCube's tool (its 1.5 cm tool sphere would hide it),
+# 7 cm beyond the iiwa's link 7 origin (inside the flange mesh at 0), 3 cm beyond the Panda's grasp
+# target (between the fingers)
+ARMS = {"powercube": {"urdf": "powercube.urdf", "end_link": "tool", "led_offset": [0.0, 0.0, 0.03]},
+        "iiwa": {"urdf": "pybullet_data:kuka_iiwa/model.urdf", "end_link": "lbr_iiwa_link_7",
+                 "led_offset": [0.0, 0.0, 0.07]},
+        "panda": {"urdf": "pybullet_data:franka_panda/panda.urdf", "end_link": "panda_grasptarget",
+                  "led_offset": [0.0, 0.0, 0.03]}}
+
+
+def arm_config(name: str) -> dict:
+    """The robot config of one of ARMS, with `pybullet_data:` resolved to the wheel's folder."""
+    if name not in ARMS:
+        raise ConfigError(f"arm {name!r} not supported. Available: {', '.join(ARMS)}")
+    cfg = dict(ARMS[name])
+    if cfg["urdf"].startswith("pybullet_data:"):
+        require_pybullet()
+        import pybullet_data
+
+        cfg["urdf"] = str(Path(pybullet_data.getDataPath()) / cfg["urdf"].split(":", 1)[1])
+    return cfg
+
+
+def check_against_model(plant: RenderedPlant, n: int, generator: Optional[torch.Generator] = None) -> dict:
+    """The world model checked against the simulator: n random configurations in the box that the
+    analytic twin sees; for those whose rendered LED is seen in both images, the measured centroid
+    against vmc_torch's FK + Tsai projection of the same point. -> {"drawn": n, "seen": int,
+    "px": [seen] 4-D norm (px), "px_image": [seen, 2] per camera (px), "mm": [seen] pybullet's
+    LED position vs vmc_torch's FK (mm)} (tensors float64)."""
+    theta, _ = plant.model.sample_where(n, plant.model.valid, generator, what="lands in the box and both images",
+                                        caller="check_against_model")
+    theta = theta.to(torch.float64)
+    u, x, seen = plant.look(theta)
+    with torch.no_grad():
+        x_model = plant.model.robot.position(theta.to(plant.dtype)).to(torch.float64)
+        u_model = plant.model.rig.project(x_model.to(plant.dtype)).to(torch.float64)
+    d = (u.to(torch.float64) - u_model)[seen]
+    return {"drawn": int(n), "seen": int(seen.sum()), "px": d.norm(dim=-1),
+            "px_image": torch.stack([d[:, :2].norm(dim=-1), d[:, 2:].norm(dim=-1)], -1),
+            "mm": 1000 * (x.to(torch.float64) - x_model)[seen].norm(dim=-1)}
