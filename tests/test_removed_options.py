@@ -34,12 +34,14 @@ def test_removed_options_load_at_the_kept_value_and_are_refused_otherwise(tmp_pa
         pipeline.save(path, learner, plant, [0], {**cfg, "model": {**cfg["model"], **extra}})
         return path
 
-    loaded = pipeline.load(saved("kept", removed))
+    loaded = pipeline.load(saved("kept", {k: 7 if v is None else v for k, v in removed.items()}))
     u = torch.rand(1, 16, 4, generator=torch.Generator().manual_seed(0)) * 1.6 - 0.8
     theta_a, _ = learner.query(u, "ma", None)
     theta_b, _ = loaded.learner.query(u, "ma", None)
     torch.testing.assert_close(theta_a, theta_b, rtol=0, atol=0)
     for key, kept in removed.items():
+        if kept is None:  # any value loads
+            continue
         other = (not kept) if isinstance(kept, bool) else kept + 1
         with pytest.raises(CheckpointError, match=f"model.{key}=") as err:
             pipeline.load(saved(key, {key: other}))

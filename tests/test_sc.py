@@ -886,32 +886,6 @@ def test_bad_stall_options_raise_config_error(option, value):
 
 
 # ------------------------------------------------------------------------------------ issue 13 options
-def test_branch_anchor_moves_to_the_nearest_anchor_of_the_same_branch():
-    """2x2x2 lattice, one seed: the winner (neuron 0) has one sub-cluster with its anchor 0.3 from u;
-    neighbour 1 holds the same branch (theta 0.05 away) with its anchor 0.1 from u, neighbour 2 another
-    branch (theta 1.0 away) with its anchor at u.  A = 0, so each coarse output is its centre."""
-    lr = RedundantSOM(1, 10, lattice=[2, 2, 2], **SCHED, capacity=2, dtype=F64,
-                      **{**BARE, "min_moves": 0, "limit_aware": False, "branch_anchor": 0.5})
-    lr.init_state([torch.Generator().manual_seed(0)])
-    u = torch.tensor([[[0.2, 0.1, 0.0, 0.0]]], dtype=F64)
-    st = lr.state
-    st["w"][0] = 5.0
-    st["w"][0, 0] = u[0, 0]
-    st["count"][0, :3] = 1
-    st["A"].zero_()
-    st["theta"][0, 0, 0] = 0.1
-    st["theta"][0, 1, 0] = 0.15
-    st["theta"][0, 2, 0] = 1.1
-    st["v"][0, 0, 0] = u[0, 0] + torch.tensor([0.3, 0, 0, 0], dtype=F64)
-    st["v"][0, 1, 0] = u[0, 0] + torch.tensor([0, 0.1, 0, 0], dtype=F64)
-    st["v"][0, 2, 0] = u[0, 0]
-    lr._cond = None
-    theta0, _ = lr.query(u, "ma", None)
-    torch.testing.assert_close(theta0[0, 0], torch.full((6,), 0.15, dtype=F64))
-    theta_off, _ = lr.with_options(branch_anchor=0.0).query(u, "ma", None)
-    torch.testing.assert_close(theta_off[0, 0], torch.full((6,), 0.1, dtype=F64))
-
-
 def test_track_error_running_mean_and_max_error_ratio_mask():
     """track_error r: err = ||v0 - u_t|| at a sub-cluster's first learning step, then
     err <- err + r (||v0 - u_t|| - err); max_error_ratio keeps err <= ratio x the best."""
@@ -1070,7 +1044,7 @@ def test_quadratic_training_and_landing_jacobian_in_the_reach(plant):
 
 @pytest.mark.parametrize("over", [dict(ridge_quad=0.0), dict(quadratic=True, jacobian="eq26"),
                                   dict(quadratic=True, anchor=False),
-                                  dict(quadratic=True, branch_anchor=0.3), dict(fine_point="x")])
+                                  dict(fine_point="x")])
 def test_quadratic_bad_combinations_raise_config_error(over):
     with pytest.raises(ConfigError, match="model.(ridge_quad|quadratic|fine_point)"):
         RedundantSOM(1, 10, lattice=[2, 2, 2], **SCHED, dtype=F64, **over)

@@ -244,7 +244,7 @@ def load(path, device="cpu", dtype=torch.float32, reach: Optional[Mapping] = Non
         cls = get_learner(name)
         known = {f.name for f in fields(cls.Options)}
         for key, kept in cls.REMOVED_OPTIONS.items():
-            if key in model and model[key] != kept:
+            if key in model and kept is not None and model[key] != kept:
                 raise CheckpointError(f"checkpoint {str(path)!r} was trained with model.{key}={model[key]!r}, an option "
                                       f"this version removed (it keeps {key}={kept!r} only)")
         options = {k: v for k, v in model.items() if k in known}  # older checkpoints kept every learner's fields

@@ -131,7 +131,7 @@ class Learner:
     name = "base"
     Options = SOMOptions
     # options measured and not kept (results/history.md): name -> the value whose behaviour stayed.
-    # A checkpoint that stored one loads when it holds that value and is refused otherwise.
+    # A checkpoint that stored one loads when it holds that value (None: any) and is refused otherwise.
     REMOVED_OPTIONS: Dict[str, object] = {}
     model_based = False  # True: plans with the plant's model (set_model), trains on no data
 

@@ -143,8 +143,6 @@ class SCOptions(SubclusterOptions):
     min_moves: int = field(default=50, metadata=TEST_TIME)  # A trained on fewer displacement pairs does not compete
     anchor_radius: float = field(default=0.05, metadata=TEST_TIME)  # only anchors this near the nearest compete (normalised px; 0: off)
     max_cond_ratio: float = field(default=2.0, metadata=TEST_TIME)  # only cond(A) <= ratio x the neuron's best competes (0: off)
-    branch_anchor: float = field(default=0.0, metadata=TEST_TIME)  # coarse move from the nearest anchor of the chosen branch among the winner's lattice neighbours (joint tolerance; 0: off)
-    branch_pool: int = field(default=64, metadata=TEST_TIME)  # ... among this many anchors nearest the target
     max_error_ratio: float = field(default=1.5, metadata=TEST_TIME)  # with track_error: only err <= ratio x the neuron's best compete (0: off)
     limit_aware: bool = field(default=True, metadata=TEST_TIME)  # keep every output inside the limits
     backtracks: int = field(default=3, metadata=TEST_TIME)  # halvings of a fine step that made the error worse
@@ -167,9 +165,9 @@ class SCOptions(SubclusterOptions):
             raise ConfigError(f"model.fine_point {self.fine_point!r} not supported. Available: {', '.join(FINE_POINTS)}")
         if not self.ridge_quad > 0:
             raise ConfigError(f"model.ridge_quad must be > 0, got {self.ridge_quad}")
-        if self.quadratic and (self.jacobian != "rls" or not self.anchor or self.branch_anchor > 0):
-            raise ConfigError(f"model.quadratic needs model.jacobian=rls, model.anchor=true and model.branch_anchor=0, "
-                              f"got {self.jacobian}, {self.anchor}, {self.branch_anchor}")
+        if self.quadratic and (self.jacobian != "rls" or not self.anchor):
+            raise ConfigError(f"model.quadratic needs model.jacobian=rls and model.anchor=true, "
+                              f"got {self.jacobian}, {self.anchor}")
         check_explore(self.explore)
         if self.min_moves < 0 or self.backtracks < 0:
             raise ConfigError(f"model.min_moves and model.backtracks must be >= 0, got {self.min_moves}, {self.backtracks}")
@@ -186,8 +184,6 @@ class SCOptions(SubclusterOptions):
         if not 0 <= self.track_error <= 1 or self.max_error_ratio < 0 or (0 < self.max_error_ratio < 1):
             raise ConfigError(f"model.track_error must be in [0, 1] and model.max_error_ratio 0 or >= 1, "
                               f"got {self.track_error}, {self.max_error_ratio}")
-        if self.branch_anchor < 0 or self.branch_pool < 1:
-            raise ConfigError(f"model.branch_anchor must be >= 0 and model.branch_pool >= 1, got {self.branch_anchor}, {self.branch_pool}")
         if self.probe < 0 or not 0 < self.probe_step <= 0.5:
             raise ConfigError(f"model.probe must be >= 0 and model.probe_step in (0, 0.5], got {self.probe}, {self.probe_step}")
 
@@ -201,7 +197,8 @@ class RedundantSOM(Explores, SubclusterSOM):
 
     name = "sc"
     Options = SCOptions
-    REMOVED_OPTIONS = {"fine_jacobian": False, "forget_fine": 0.0}
+    REMOVED_OPTIONS = {"fine_jacobian": False, "forget_fine": 0.0, "branch_anchor": 0.0,
+                       "branch_pool": None}  # None: any value (it acted only with branch_anchor > 0)
     BANK = ("theta", "A", "v", "R", "Q", "pairs")
     QUAD_BANK = ("M",)  # quadratic: the second-order model
 
@@ -494,14 +491,6 @@ class RedundantSOM(Explores, SubclusterSOM):
             theta0 = th + self.limit_scaled(th, offset)
         return Candidates(th, theta0, A, mask, cond, theta_current), mu
 
-    def query(self, u: torch.Tensor, criterion="la", theta_current=None):
-        """Eq. (27), with branch_anchor > 0 moved to the nearest anchor of the chosen branch (see
-        `branch_nearest`)."""
-        theta0, A = super().query(u, criterion, theta_current)
-        if self.branch_anchor > 0 and self.anchor:
-            theta0, A = self.branch_nearest(u, theta0, A)
-        return theta0, A
-
     def query_local(self, u: torch.Tensor, criterion="la", theta_current=None):
         """quadratic: `query`'s answer and the chosen sub-cluster's model Jacobian as a function of
         the image: -> (theta0 [S, T, 6], A [S, T, 6, 4], jacobian_at(v [S, T, 4]) -> [S, T, 6, 4])."""
@@ -513,48 +502,3 @@ class RedundantSOM(Explores, SubclusterSOM):
         idx = self.seeds.view(-1, 1)
         M, v_anchor = self.state["M"][idx, mu, beta], self.state["v"][idx, mu, beta]  # [S, T, 6, 14], [S, T, 4]
         return self.pick(c.theta0, beta), self.pick(c.A, beta), M, v_anchor
-
-    def branch_nearest(self, u: torch.Tensor, theta_ref: torch.Tensor, A_ref: torch.Tensor, chunk: int = 256):
-        """The criterion chose a branch (its coarse output theta_ref [S, T, 6]); the same branch is
-        held by sub-clusters of the winner's lattice neighbours too, whose anchors v^k may lie
-        nearer the target.  Among the branch_pool live (trained) sub-clusters of the winner and its
-        26 neighbours whose anchors are nearest u, those whose coarse output Eq. (23) lies within
-        branch_anchor of theta_ref (normalised joint space) are the branch; the coarse move and A
-        come from the one whose anchor is nearest u (theta_ref's own when none is nearer).
-        -> (theta0 [S, T, 6], A [S, T, 6, 4] for the fine steps)."""
-        outs = [self._branch_nearest(u[:, a:a + chunk], theta_ref[:, a:a + chunk], A_ref[:, a:a + chunk])
-                for a in range(0, u.shape[1], chunk)]
-        return torch.cat([o[0] for o in outs], 1), torch.cat([o[1] for o in outs], 1)
-
-    def _branch_nearest(self, u, theta_ref, A_ref):
-        nbr, nbr_ok = self._neighbours(1)
-        mu = self.winner_live(u)  # [S, T]
-        S, T = mu.shape
-        gam = nbr[mu]  # [S, T, M]
-        count = self.gather_neuron("count", gam)  # [S, T, M]
-        live = (torch.arange(self.capacity, device=self.device) < count.unsqueeze(-1)) & nbr_ok[mu].unsqueeze(-1)
-        if self.min_moves > 0:
-            live = live & (self.gather_neuron("pairs", gam) >= self.min_moves)
-        flat = lambda x: x.reshape(S, T, -1, *x.shape[4:])  # [S, T, M, C, ...] -> [S, T, M*C, ...]
-        d = (u[:, :, None, None] - self.gather_neuron("v", gam)).norm(dim=-1).masked_fill(~live, float("inf"))
-        k = min(self.branch_pool, d.shape[2] * d.shape[3])
-        dk, pick = flat(d).topk(k, dim=-1, largest=False)  # [S, T, k]
-        ncap = self.capacity
-        g, j = torch.gather(gam, 2, pick // ncap), pick % ncap  # neuron and slot of each
-        idx2 = self.seeds.view(-1, 1, 1)
-        th, A, v = self.state["theta"][idx2, g, j], self.state["A"][idx2, g, j], self.state["v"][idx2, g, j]
-        offset = mat_vec(A, u.unsqueeze(2) - v)
-        if self.limit_aware:
-            offset = free_step(th, offset)
-            offset = offset * step_into_limits(th, offset).unsqueeze(-1)
-        theta0 = th + offset  # [S, T, k, 6]
-        same = torch.isfinite(dk) & ((theta0 - theta_ref.unsqueeze(2)).norm(dim=-1) <= self.branch_anchor)
-        if self.limit_aware:
-            same = same & (theta0.abs() <= 1).all(-1)
-        best = torch.where(same, dk, torch.full_like(dk, float("inf"))).argmin(-1)  # [S, T]: pool sorted by distance
-        found = same.any(-1)
-        theta_b = torch.gather(theta0, 2, best[..., None, None].expand(S, T, 1, theta0.shape[-1])).squeeze(2)
-        jb, gb = j.gather(2, best.unsqueeze(-1)).squeeze(-1), g.gather(2, best.unsqueeze(-1)).squeeze(-1)
-        A_b = self.state["A"][self.seeds.view(-1, 1), gb, jb]
-        return (torch.where(found.unsqueeze(-1), theta_b, theta_ref),
-                torch.where(found[..., None, None], A_b, A_ref))
