@@ -136,7 +136,6 @@ class SCOptions(SubclusterOptions):
     quadratic: bool = True  # Eqs. (23), (26): a second-order local inverse theta^j + A d + H[d, d] / 2 by RLS (module docstring)
     ridge_quad: float = 1.0  # ... RLS ridge on its quadratic coefficients (features scaled by QUAD_SCALE)
     fine_point: str = field(default="landing", metadata=TEST_TIME)  # ... where Eq. (28)'s first fine step (and the training fine move) takes its Jacobian: anchor | landing | midpoint
-    coarse_pairs: bool = True  # RLS: A also learns from the coarse pair (anchor -> landing), not only the fine one
     track_error: float = 0.2  # rate of each sub-cluster's running mean coarse image error on training targets (0: off)
     online_anchor_eta: float = 0.5  # online learning: anchors learn the plant's bias from coarse errors (0: off)
     online_anchor_sigma: float = 1.5  # ... over the lattice neighbours, exp(-d^2 / sigma^2)
@@ -198,7 +197,8 @@ class RedundantSOM(Explores, SubclusterSOM):
     name = "sc"
     Options = SCOptions
     REMOVED_OPTIONS = {"fine_jacobian": False, "forget_fine": 0.0, "branch_anchor": 0.0,
-                       "branch_pool": None}  # None: any value (it acted only with branch_anchor > 0)
+                       "branch_pool": None,  # None: any value (it acted only with branch_anchor > 0)
+                       "coarse_pairs": True}
     BANK = ("theta", "A", "v", "R", "Q", "pairs")
     QUAD_BANK = ("M",)  # quadratic: the second-order model
 
@@ -360,7 +360,7 @@ class RedundantSOM(Explores, SubclusterSOM):
             return
         # the displacement pairs of this step's moves: coarse (from the anchor) and fine
         pairs = [(theta1 - theta0, v1 - v0)]
-        if self.anchor and self.coarse_pairs:
+        if self.anchor:  # the coarse pair, from the anchor to the landing
             pairs.append((theta0 - bank["theta"], v0 - bank["v"]))
         self._rls(bank, live, "A", "R", "Q", pairs, self.forget)
         bank["pairs"] = bank["pairs"] + live * len(pairs)
@@ -373,11 +373,9 @@ class RedundantSOM(Explores, SubclusterSOM):
 
     def _learn_quadratic(self, bank, live, theta0, v0, theta1, v1) -> None:
         """quadratic: the RLS of M over the pair features f(d_b) - f(d_a) (d = v - v^j) of the fine
-        pair and (coarse_pairs) the coarse pair from the anchor (f(0) = 0); A = M[..., :4]."""
+        pair and the coarse pair from the anchor (f(0) = 0); A = M[..., :4]."""
         f0 = quad_features(self.E, v0 - bank["v"])
-        pairs = [(theta1 - theta0, quad_features(self.E, v1 - bank["v"]) - f0)]
-        if self.coarse_pairs:
-            pairs.append((theta0 - bank["theta"], f0))
+        pairs = [(theta1 - theta0, quad_features(self.E, v1 - bank["v"]) - f0), (theta0 - bank["theta"], f0)]
         self._rls(bank, live, "M", "R", "Q", pairs, self.forget)
         bank["A"] = torch.where(live[..., None, None], bank["M"][..., :4], bank["A"])
         bank["pairs"] = bank["pairs"] + live * len(pairs)
