@@ -40,8 +40,7 @@ def _sc_cfg(**over):
     """model=sc's options (SCOptions), shrunk for tests (3x3x3 lattice, softer spread) and overridden."""
     # the test-time refinements are tested on their own below; elsewhere they are off so each
     # mechanism is checked against its hand-worked reference
-    cfg = dict(lattice=[3, 3, 3], sigma=[2.0, 0.5], max_cond_ratio=0.0, anchor_radius=0.0, broyden=False, probe=0,
-               restarts=0)
+    cfg = dict(lattice=[3, 3, 3], sigma=[2.0, 0.5], max_cond_ratio=0.0, anchor_radius=0.0, broyden=False, probe=0)
     cfg.update(over)
     return cfg
 
@@ -821,12 +820,11 @@ def test_probe_jacobian_matches_autograd(plant):
     torch.testing.assert_close(J, J_true, rtol=0, atol=1e-4 * float(J_true.abs().max()))
 
 
-def test_probe_and_restart_rescue_stalled_reaches(plant):
+def test_probe_rescues_stalled_reaches(plant):
     """The hand-made neuron with useless Jacobians (A = 0: every fine step stands still) and anchors
     where its centres are seen; targets just off the chosen centre (MA: slot 1). Every reach stalls
     after its first fine step: with probe=1 the second fine step is the Newton step of the measured
-    J (6 extra moves); with restarts=1 and no probe, it is the coarse output of the criterion's
-    second candidate (slot 2), and the second stall moves nowhere (no third restart allowed)."""
+    J (6 extra moves)."""
     up = UnitPlant(plant, limiter=True)
     g = torch.Generator().manual_seed(11)
 
@@ -849,12 +847,6 @@ def test_probe_and_restart_rescue_stalled_reaches(plant):
     assert float((err[2] / err[1]).max()) < 0.05  # a Newton step on the measured J
     assert torch.equal(res.robot_moves[0], torch.full((20,), 4.0 + 6, dtype=F64))  # 6 probes each, once
     assert float(res.theta.abs().max()) <= 1.0 and not bool(res.outside.any())
-    lr = hand(restarts=1)
-    res = lr.reach(u, up, "ma", None, fine_steps=3)
-    second = lr.state["theta"][0, 3, 2]  # MA's next: ||(-0.2, 0.3, 0, 0, 0.4)|| = 0.54 after slot 1's 0.5
-    torch.testing.assert_close(res.theta[1, 0], centre.expand(20, 6), rtol=0, atol=0)
-    torch.testing.assert_close(res.theta[2:, 0], second.expand(2, 20, 6), rtol=0, atol=1e-12)
-    assert torch.equal(res.robot_moves[0], torch.full((20,), 4.0, dtype=F64))  # a restart is one move
 
 
 def test_probe_budget_probes_the_first_stalled_reaches_only(plant, monkeypatch):
@@ -878,7 +870,7 @@ def test_probe_budget_probes_the_first_stalled_reaches_only(plant, monkeypatch):
     assert float((err[2, :8] / err[1, :8]).max()) < 0.05 and torch.equal(err[2, 8:], err[1, 8:])
 
 
-@pytest.mark.parametrize("option,value", [("restarts", -1), ("stall_ratio", 0.0), ("stall_ratio", 1.5),
+@pytest.mark.parametrize("option,value", [("stall_ratio", 0.0), ("stall_ratio", 1.5),
                                           ("stall_px", -1.0), ("probe", -1), ("probe_step", 0.0)])
 def test_bad_stall_options_raise_config_error(option, value):
     with pytest.raises(ConfigError, match=f"model.{option}"):

@@ -176,10 +176,10 @@ def test_evaluate_changes_test_time_options(tiny_run, tmp_path):
     out, _ = tiny_run
     ck = f"checkpoint={out / 'checkpoint.safetensors'}"
     proc = run("vmc_torch.evaluate", [ck, "n_test=200", "fine_steps=3", "reach.backtracks=0", "reach.probe=0",
-                                      "reach.restarts=0", f"hydra.run.dir={tmp_path}"], tmp_path)
+                                      f"hydra.run.dir={tmp_path}"], tmp_path)
     assert proc.returncode == 0, proc.stderr[-2000:]
     r = json.loads((tmp_path / "results.json").read_text())
-    assert r["reach"] == {"backtracks": 0, "probe": 0, "restarts": 0}
+    assert r["reach"] == {"backtracks": 0, "probe": 0}
     assert all(v["robot_moves_per_query"] == 4.0 for v in r["tasks"]["isolated"].values())
     proc = run("vmc_torch.evaluate", [ck, "reach.probe=-1", f"hydra.run.dir={tmp_path}"], tmp_path)
     assert _assert_one_line_error(proc, "model.probe").startswith("error:")

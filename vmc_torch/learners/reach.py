@@ -4,9 +4,9 @@ and the parts a learner may plug into it (`Learner.reach_parts`).
 The loop itself only moves the arm and looks; each refinement is a `ReachPart` with hooks that
 read and change one `ReachState`, called in the order the learner lists its parts:
 
-    begin(r, ...)   once, before the coarse move (may supply the coarse output, e.g. Restarts)
+    begin(r, ...)   once, before the coarse move (may supply the coarse output, e.g. LandingJacobian)
     before_step(r)  at the start of each fine step (LandingJacobian, Probe)
-    shape_step(r)   on the proposed step r.step (LimitAware, Restarts)
+    shape_step(r)   on the proposed step r.step (LimitAware)
     after_move(r)   after the arm moved to r.new and looked (Backtrack)
     learn(r)        from the move just tried (Broyden)
     end_step(r)     before the arm's state advances (StallWatch)
@@ -37,8 +37,8 @@ class ReachState:
 
     u [.., 4] target (unit); theta [.., 6], v [.., 4], x [.., 3] m: where the arm is; A [.., 6, 4]
     the map of Eq. (28); outside [..] the last command left the limits; robot_moves [..] robot moves
-    so far; k the fine step (1-based); step [.., 6] the proposed joint step; restart [..] this step is a
-    restart (not a fine move); new, v_new, x_new: where the move went; tried, v_tried: the last
+    so far; k the fine step (1-based); step [.., 6] the proposed joint step; new, v_new, x_new:
+    where the move went; tried, v_tried: the last
     move tried (kept or undone: what Broyden learns from); stalled [..] or None (StallWatch)."""
 
     u: torch.Tensor
@@ -51,7 +51,6 @@ class ReachState:
     robot_moves: torch.Tensor = None
     k: int = 0
     step: torch.Tensor = None
-    restart: torch.Tensor = None
     new: torch.Tensor = None
     v_new: torch.Tensor = None
     x_new: torch.Tensor = None
@@ -108,7 +107,6 @@ def reach(query: Callable, u: torch.Tensor, plant: UnitPlant, criterion, theta_c
         for p in parts:
             p.before_step(r)
         r.step = mat_vec(r.A, u - r.v)  # Eq. (28)
-        r.restart = torch.zeros_like(r.outside)
         for p in parts:
             p.shape_step(r)
         r.new, r.outside = plant.command(r.theta + r.step)
@@ -141,7 +139,7 @@ class LimitAware(ReachPart):
 
 class StallWatch(ReachPart):
     """Marks a reach stalled when its fine step kept more than `ratio` of an image error above
-    `px` (pixels); Probe and Restarts act on stalled reaches."""
+    `px` (pixels); Probe acts on stalled reaches."""
 
     def __init__(self, ratio: float, px: float):
         self.ratio, self.px = float(ratio), float(px)
@@ -153,7 +151,7 @@ class StallWatch(ReachPart):
     def end_step(self, r: ReachState) -> None:
         err_px = ((r.u - r.v) * self.u_half).norm(dim=-1)
         new_px = ((r.u - r.v_new) * self.u_half).norm(dim=-1)
-        r.stalled = ~r.restart & (new_px > self.ratio * err_px) & (new_px > self.px)
+        r.stalled = (new_px > self.ratio * err_px) & (new_px > self.px)
 
 
 class Probe(ReachPart):
@@ -210,31 +208,10 @@ class LandingJacobian(ReachPart):
             r.A = self.jacobian_at((r.v + r.u) / 2 if self.midpoint else r.v)
 
 
-class Restarts(ReachPart):
-    """§4.4: a reach still stalled moves to the criterion's next candidate (its coarse output and
-    A) instead of a fine step, up to `times` times; needs the learner's `ranked`."""
-
-    def __init__(self, times: int):
-        self.times = int(times)
-
-    def begin(self, r: ReachState, learner, criterion, theta_current):
-        self.theta0, self.A, self.valid = learner.ranked(r.u, criterion, theta_current, self.times + 1)
-        self.used = torch.zeros(r.u.shape[:-1], device=r.u.device, dtype=torch.long)  # candidates left behind
-        return self.theta0[0], self.A[0]
-
-    def shape_step(self, r: ReachState) -> None:
-        nxt = (self.used + 1).clamp(max=self.times).unsqueeze(0)
-        r.restart = r.stalled & (self.used < self.times) & self.valid.gather(0, nxt).squeeze(0)
-        pick = r.restart.unsqueeze(-1)
-        r.step = torch.where(pick, _take(self.theta0, nxt) - r.theta, r.step)
-        r.A = torch.where(pick.unsqueeze(-1), _take(self.A, nxt), r.A)
-        self.used = self.used + r.restart
-
-
 class Backtrack(ReachPart):
     """Eq. (28) guarded: a fine step that made the image error worse is halved, up to `times` times
     (masked: a real arm moves only where it is worse), and undone if still worse after the last
-    halving (the arm goes back, one more move). A restart is kept as it is."""
+    halving (the arm goes back, one more move)."""
 
     def __init__(self, times: int):
         self.times = int(times)
@@ -244,7 +221,7 @@ class Backtrack(ReachPart):
         err = (r.u - v).norm(dim=-1)
         step = r.step
         for b in range(self.times + 1):
-            worse = ((r.u - r.v_new).norm(dim=-1) > err) & ~r.restart
+            worse = (r.u - r.v_new).norm(dim=-1) > err
             r.robot_moves = r.robot_moves + worse
             pick = worse.unsqueeze(-1)
             if b == self.times:
@@ -270,8 +247,7 @@ class Broyden(ReachPart):
         self.rate = float(rate)
 
     def learn(self, r: ReachState) -> None:
-        r.A = torch.where(r.restart[..., None, None], r.A,
-                          broyden_update(r.A, r.tried - r.theta, r.v_tried - r.v, rate=self.rate))
+        r.A = broyden_update(r.A, r.tried - r.theta, r.v_tried - r.v, rate=self.rate)
 
 
 # ---------------------------------------------------------------------------------------- helpers
@@ -301,11 +277,6 @@ def position_pinv(J: torch.Tensor, rtol: float = 1e-6) -> torch.Tensor:
     return Vh.transpose(-1, -2) @ (inv.unsqueeze(-1) * U.transpose(-1, -2))
 
 
-def _take(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-    """x [n, S, T, ...] at index [1, S, T] along the first axis -> [S, T, ...]."""
-    return torch.take_along_dim(x, index.view(*index.shape, *([1] * (x.dim() - 3))), dim=0).squeeze(0)
-
-
 def free_step(theta: torch.Tensor, step: torch.Tensor, tol: float = 1e-9) -> torch.Tensor:
     """Drop the components of a step that push a joint already on its limit further out, so one
     blocked joint does not freeze the others (then scale with step_into_limits): [..., 6]."""
@@ -322,5 +293,5 @@ def step_into_limits(theta: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
     return ratio.clamp(0.0, 1.0).amin(dim=-1)
 
 
-__all__ = ["ReachState", "ReachPart", "reach", "LandingJacobian", "LimitAware", "StallWatch", "Probe", "Restarts", "Backtrack",
+__all__ = ["ReachState", "ReachPart", "reach", "LandingJacobian", "LimitAware", "StallWatch", "Probe", "Backtrack",
            "Broyden", "probe_jacobian", "position_pinv", "free_step", "step_into_limits"]

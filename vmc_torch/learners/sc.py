@@ -24,12 +24,10 @@ departs from; the learner only commands the arm and looks (no model Jacobian, no
   never excited; the network is not changed.
 - online_anchor_eta (§5.2's online fine-tuning): while solving online, the anchors also learn the
   deployed plant's bias from each coarse move's error (see `adapt`); 0 turns it off.
-- probe, restarts (Eq. 28): a reach is stalled when its fine step kept more than stall_ratio of an
-  image error above stall_px. A stalled reach first
-  measures the image Jacobian J where it is, by one small move of each joint (6 robot moves), and
-  continues with A = pinv(J) over the joints not on a limit, keeping its branch (up to `probe`
-  times); after that it moves to the criterion's next candidate (its coarse output, Eq. 27)
-  instead of a fine step (up to `restarts` times). Neither acts before the second fine step, so
+- probe (Eq. 28): a reach is stalled when its fine step kept more than stall_ratio of an image
+  error above stall_px. A stalled reach measures the image Jacobian J where it is, by one small
+  move of each joint (6 robot moves), and continues with A = pinv(J) over the joints not on a
+  limit, keeping its branch (up to `probe` times). It never acts before the second fine step, so
   Table III's one-fine-step figure is the network's alone.
 - quadratic (Eqs. 23, 26, 28): each sub-cluster's local inverse is second order,
   theta(v) = theta^j + A d + H[d, d] / 2 with d = v - v^j, fitted by the same RLS over the
@@ -52,7 +50,7 @@ from ..criteria import Candidates, choose
 from ..errors import ConfigError
 from ..linalg import UNROLL_MIN_BATCH, mat_vec, solve_spd_right, written_out
 from .base import TEST_TIME, Explores, UnitPlant, broyden_update, check_explore
-from .reach import (Backtrack, Broyden, LandingJacobian, LimitAware, Probe, Restarts, StallWatch, free_step,
+from .reach import (Backtrack, Broyden, LandingJacobian, LimitAware, Probe, StallWatch, free_step,
                     step_into_limits)
 from .sc_paper import SubclusterOptions, SubclusterSOM
 
@@ -148,7 +146,6 @@ class SCOptions(SubclusterOptions):
     broyden: bool = field(default=True, metadata=TEST_TIME)  # each reach refines its own A (secant)
     probe: int = field(default=3, metadata=TEST_TIME)  # a stalled reach measures J by joint probes, up to n times
     probe_step: float = field(default=0.01, metadata=TEST_TIME)  # ... each probe moves one joint this far (normalised)
-    restarts: int = field(default=0, metadata=TEST_TIME)  # then it moves to the next candidate, up to n times
     stall_ratio: float = field(default=0.5, metadata=TEST_TIME)  # stalled: a fine step kept more than this of the error
     stall_px: float = field(default=0.3, metadata=TEST_TIME)  # ... and left more than this (px): above the noise floor
 
@@ -177,9 +174,9 @@ class SCOptions(SubclusterOptions):
         if self.online_anchor_eta < 0 or not self.online_anchor_sigma > 0:
             raise ConfigError(f"model.online_anchor_eta must be >= 0 and model.online_anchor_sigma > 0, "
                               f"got {self.online_anchor_eta}, {self.online_anchor_sigma}")
-        if self.restarts < 0 or not 0 < self.stall_ratio <= 1 or not self.stall_px >= 0:
-            raise ConfigError(f"model.restarts must be >= 0, model.stall_ratio in (0, 1] and model.stall_px >= 0, "
-                              f"got {self.restarts}, {self.stall_ratio}, {self.stall_px}")
+        if not 0 < self.stall_ratio <= 1 or not self.stall_px >= 0:
+            raise ConfigError(f"model.stall_ratio must be in (0, 1] and model.stall_px >= 0, "
+                              f"got {self.stall_ratio}, {self.stall_px}")
         if not 0 <= self.track_error <= 1 or self.max_error_ratio < 0 or (0 < self.max_error_ratio < 1):
             raise ConfigError(f"model.track_error must be in [0, 1] and model.max_error_ratio 0 or >= 1, "
                               f"got {self.track_error}, {self.max_error_ratio}")
@@ -198,7 +195,7 @@ class RedundantSOM(Explores, SubclusterSOM):
     Options = SCOptions
     REMOVED_OPTIONS = {"fine_jacobian": False, "forget_fine": 0.0, "branch_anchor": 0.0,
                        "branch_pool": None,  # None: any value (it acted only with branch_anchor > 0)
-                       "coarse_pairs": True}
+                       "coarse_pairs": True, "restarts": 0}
     BANK = ("theta", "A", "v", "R", "Q", "pairs")
     QUAD_BANK = ("M",)  # quadratic: the second-order model
 
@@ -212,11 +209,9 @@ class RedundantSOM(Explores, SubclusterSOM):
             self.BANK = self.BANK + ("err",)
 
     def reach_parts(self, own_query: bool = True) -> List:
-        """Eq. (28)'s refinements, in the order they act (see vmc_torch.learners.reach); restarts
-        need the learner's own ranked candidates, so a caller's query turns them off."""
-        restarts = self.restarts if own_query else 0
+        """Eq. (28)'s refinements, in the order they act (see vmc_torch.learners.reach)."""
         parts = []
-        if self.probe or restarts:
+        if self.probe:
             parts.append(StallWatch(self.stall_ratio, self.stall_px))
         if self.probe:
             parts.append(Probe(self.probe, self.probe_step))
@@ -224,8 +219,6 @@ class RedundantSOM(Explores, SubclusterSOM):
             parts.insert(0, LandingJacobian(self.fine_point == "midpoint"))
         if self.limit_aware:
             parts.append(LimitAware())
-        if restarts:
-            parts.append(Restarts(restarts))
         if self.backtracks:
             parts.append(Backtrack(self.backtracks))
         if self.broyden:
