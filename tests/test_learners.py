@@ -82,11 +82,10 @@ class NpPlant:
         return v.numpy().copy()
 
 
-def ksom_reference(w, theta, A, u_train, sides, sched, t_max, plant: NpPlant, theta_limit=True, a_decay=0.0,
+def ksom_reference(w, theta, A, u_train, sides, sched, t_max, plant: NpPlant, theta_limit=True,
                    explore=None, margin=0.0, own_error=False, pull=0.0):
     """§3, Eqs. (6)-(16), one sample and one neuron at a time; all updates from the old parameters.
-    theta_limit: Eq. (14) followed by a hard limiter, theta_gamma clipped to [-1, 1]; a_decay:
-    Eq. (15) with weight decay, A_gamma -= eta_a (h_gamma / s) a_decay A_gamma; explore [N, 6]:
+    theta_limit: Eq. (14) followed by a hard limiter, theta_gamma clipped to [-1, 1]; explore [N, 6]:
     added to each step's fine move (Eq. 8); margin: both moves clipped to [-(1 - margin), 1 - margin] first;
     own_error: Eqs. (11)-(12) with neuron g's own prediction in the brackets, weighted by h_g (not h_g / s);
     pull: that bracket minus pull * (theta_g - A_g (A_g^T A_g + 1e-4 I)^-1 A_g^T theta_g)."""
@@ -133,7 +132,7 @@ def ksom_reference(w, theta, A, u_train, sides, sched, t_max, plant: NpPlant, th
             new_theta[g] = theta[g] + eta_t * d_theta  # Eq. (14)
             if theta_limit:
                 new_theta[g] = np.clip(new_theta[g], -1.0, 1.0)
-            new_A[g] = A[g] + eta_a * d_A - eta_a * a_decay * h[g] / s * A[g]  # Eq. (15)
+            new_A[g] = A[g] + eta_a * d_A  # Eq. (15)
         w, theta, A = new_w, new_theta, new_A
     return w, theta, A
 
@@ -197,19 +196,19 @@ def _maxdiff(a, b):
 
 
 # ------------------------------------------------------------------------------------ 1. KSOM
-@pytest.mark.parametrize("limiter,theta_init,theta_limit,a_decay,explore,margin,own_error,pull", [
-    (True, "centre", True, 0.1, 0.0, 0.0, False, 0.0), (False, "centre", True, 0.0, 0.0, 0.0, False, 0.0),
-    (True, "uniform", False, 0.0, 0.0, 0.0, False, 0.0), (False, "uniform", False, 0.3, 0.0, 0.0, False, 0.0),
-    (True, "centre", False, 0.0, 0.2, 0.0, False, 0.0), (True, "uniform", False, 0.0, 0.2, 0.3, False, 0.0),
-    (True, "centre", True, 0.0, 0.2, 0.1, True, 0.0), (False, "uniform", False, 0.1, 0.0, 0.0, True, 0.0),
-    (True, "centre", True, 0.0, 0.2, 0.1, True, 0.3), (False, "uniform", False, 0.0, 0.0, 0.0, True, 0.3)])
-def test_ksom_matches_per_neuron_reference(plant, data40, limiter, theta_init, theta_limit, a_decay, explore, margin,
+@pytest.mark.parametrize("limiter,theta_init,theta_limit,explore,margin,own_error,pull", [
+    (True, "centre", True, 0.0, 0.0, False, 0.0), (False, "centre", True, 0.0, 0.0, False, 0.0),
+    (True, "uniform", False, 0.0, 0.0, False, 0.0), (False, "uniform", False, 0.0, 0.0, False, 0.0),
+    (True, "centre", False, 0.2, 0.0, False, 0.0), (True, "uniform", False, 0.2, 0.3, False, 0.0),
+    (True, "centre", True, 0.2, 0.1, True, 0.0), (False, "uniform", False, 0.0, 0.0, True, 0.0),
+    (True, "centre", True, 0.2, 0.1, True, 0.3), (False, "uniform", False, 0.0, 0.0, True, 0.3)])
+def test_ksom_matches_per_neuron_reference(plant, data40, limiter, theta_init, theta_limit, explore, margin,
                                            own_error, pull):
     u, th = data40
     N = u.shape[1]
     sides = (2, 2, 2)
     learner = KSOM(1, N, lattice=list(sides), **SCHED, a_init_scale=0.5, dtype=F64, theta_init=theta_init,
-                   theta_limit=theta_limit, a_decay=a_decay, explore=explore, train_margin=margin, own_error=own_error,
+                   theta_limit=theta_limit, explore=explore, train_margin=margin, own_error=own_error,
                    self_motion_pull=pull)
     learner.init_state([torch.Generator().manual_seed(7)])
     init = {k: _np(v[0]).copy() for k, v in learner.state.items()}
@@ -217,7 +216,7 @@ def test_ksom_matches_per_neuron_reference(plant, data40, limiter, theta_init, t
     streams = learner.draw_streams(N, torch.Generator().manual_seed(3))  # {"explore": [N, 6]}
     assert streams["explore"].std() == pytest.approx(explore, rel=0.3, abs=1e-12)
     learner.fit(u, th, up, streams={k: v.unsqueeze(0) for k, v in streams.items()})
-    options = dict(theta_limit=theta_limit, a_decay=a_decay, explore=_np(streams["explore"]), margin=margin,
+    options = dict(theta_limit=theta_limit, explore=_np(streams["explore"]), margin=margin,
                    own_error=own_error, pull=pull)
 
     def reference(ref_plant=None, **change):  # the per-neuron run of this case, with options changed
@@ -280,7 +279,7 @@ def test_ksom_window_matches_full_neighbourhood(plant, data40, own_error):
     assert sizes[0] == 64 and sizes[-1] == 1 and any(1 < n < 64 for n in sizes), sizes
     for s in range(2):
         w, theta, A = ksom_reference(init["w"][s], init["theta"][s], init["A"][s], _np(u[0]), sides, sched, N, NpPlant(up),
-                                     theta_limit=learner.theta_limit, a_decay=learner.a_decay,
+                                     theta_limit=learner.theta_limit,
                                      margin=learner.train_margin, own_error=own_error)
         assert _maxdiff(_np(learner.state["w"][s]), w) <= TOL
         assert _maxdiff(_np(learner.state["theta"][s]), theta) <= TOL
@@ -294,7 +293,7 @@ def test_ksom_theta_starts_at_range_centre():
     b = KSOM(2, 10, lattice=[3, 3, 3], **SCHED, theta_init="uniform", dtype=F64)
     for lr in (a, b):
         lr.init_state([torch.Generator().manual_seed(3), torch.Generator().manual_seed(4)])
-    assert a.theta_init == "centre" and not a.theta_limit and a.limiter and a.a_decay == 0.0
+    assert a.theta_init == "centre" and not a.theta_limit and a.limiter
     assert a.explore == 0.05 and a.train_margin == 0.1 and not a.own_error
     assert torch.equal(a.state["theta"], torch.zeros(2, 27, 6, dtype=F64))
     assert torch.equal(a.state["w"], b.state["w"]) and torch.equal(a.state["A"], b.state["A"])
@@ -315,7 +314,7 @@ def test_ksom_theta_limit_keeps_theta_inside(plant, data40):
     u, th = data40
     out = {}
     for theta_limit in (True, False):
-        lr = KSOM(1, u.shape[1], lattice=[2, 2, 2], **SCHED, a_init_scale=2.0, theta_limit=theta_limit, a_decay=0.0,
+        lr = KSOM(1, u.shape[1], lattice=[2, 2, 2], **SCHED, a_init_scale=2.0, theta_limit=theta_limit,
                   train_margin=0.0, dtype=F64)
         lr.init_state([torch.Generator().manual_seed(7)])
         lr.fit(u, th, UnitPlant(plant, limiter=False))
@@ -835,29 +834,6 @@ def test_reach_converges_with_exact_jacobian(plant, name):
                                    rtol=0, atol=1e-12)
     # x is where the arm went
     torch.testing.assert_close(res.x[0, 0, 0], plant.position(plant.normaliser.theta_from_unit(res.theta[0, 0, 0])))
-
-
-def test_ksom_fine_secant_is_eq12_on_the_reach_copy_of_A(plant):
-    """reach.fine_secant: every fine step after the first takes the A_bar of the one before moved
-    by Eq. (12)'s secant step at eta_a's final value (0.1 here) from that move (computed here by
-    hand); the network is not changed; off, every fine step uses the query's A_bar."""
-    up, th_star, u_star, A, target = _jacobian_setup(plant)
-    lr = _reach_learner("ksom", th_star, u_star, 2 * A)  # a wrong A: the secant step corrects it
-    u = target.view(1, 1, 4)
-    before = {k: v.clone() for k, v in lr.state.items()}
-    net = lr.with_options(fine_secant=True)
-    on, off = net.reach(u, up, "la", fine_steps=3), lr.reach(u, up, "la", fine_steps=3)
-    A_k = lr.query(u, "la", None)[1][0, 0]
-    for k in range(1, 4):  # Eq. (8) with A_k, then Eq. (12) on A_k at rate 0.1
-        th_prev, v_prev = on.theta[k - 1, 0, 0], on.v[k - 1, 0, 0]
-        step = th_prev + A_k @ (target - v_prev)
-        torch.testing.assert_close(on.theta[k, 0, 0], step.clamp(-1, 1), rtol=0, atol=1e-12)
-        dv, dth = on.v[k, 0, 0] - v_prev, on.theta[k, 0, 0] - th_prev
-        A_k = A_k + 0.1 * torch.outer(dth - A_k @ dv, dv) / dv.square().sum()
-    torch.testing.assert_close(on.theta[:2], off.theta[:2], rtol=0, atol=0)  # the first fine step is Eq. (8)'s
-    assert (on.theta[2] - off.theta[2]).abs().max() > 1e-6
-    for k, v in before.items():
-        assert torch.equal(net.state[k], v) and torch.equal(lr.state[k], v), k
 
 
 def test_unit_plant_command_limits(plant):

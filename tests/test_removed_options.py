@@ -23,7 +23,7 @@ def _trained(model: str):
     return pipeline.train(plant, cfg["model"], seeds=[0], n_train=100).learner, plant, cfg
 
 
-@pytest.mark.parametrize("model", ["sc"])
+@pytest.mark.parametrize("model", ["sc", "ksom"])
 def test_removed_options_load_at_the_kept_value_and_are_refused_otherwise(tmp_path, model):
     removed = LEARNERS[model].REMOVED_OPTIONS
     assert removed, f"{model} declares no removed option"

@@ -91,7 +91,7 @@ def check_option_keys(overrides, config_name: str) -> None:
 
 
 def check_override_types(overrides, config_name: str) -> None:
-    """A value the structured config cannot take (`reach.fine_secant=maybe` for a bool, `seed=abc`
+    """A value the structured config cannot take (`model.limiter=maybe` for a bool, `seed=abc`
     for an int): one line and exit status 2 instead of Hydra's report.  The overrides are composed
     once as Hydra will (sweeps, `hydra.` keys and flags are left to Hydra)."""
     if any(a in ("-m", "--multirun") or a.startswith("--") for a in overrides):

@@ -15,8 +15,7 @@ import torch
 from ..criteria import Criterion
 from ..errors import ConfigError
 from ..linalg import mat_vec, solve_spd_right
-from .base import TEST_TIME, Explores, Learner, SOMOptions, UnitPlant, check_explore, per_seed, secant_gain, uniform
-from .reach import Broyden
+from .base import Explores, Learner, SOMOptions, UnitPlant, check_explore, per_seed, secant_gain, uniform
 
 
 
@@ -44,16 +43,6 @@ class KSOMOptions(SOMOptions):
     # Eq. (14) followed by clamping theta_gamma to the joint limits (off: the clamp costs accuracy;
     # 20 seeds, explored, margin 0: 37.8 -> 76.5 mm mean when on; the commands are limited anyway)
     theta_limit: bool = False
-    # Eq. (15) with weight decay (regularised least squares), A_gamma -= eta_a (h_gamma / s) a_decay
-    # A_gamma: the older cure for A's self-motion part; with exploration it only shrinks A (20 seeds,
-    # explore 0.05, margin 0: a_decay 0 -> 37.8 mm mean, 0.1 -> 58.7)
-    a_decay: float = 0.0
-    # Eq. (12) during a reach's fine moves (§5.3: "the parameters are updated even during the
-    # testing phase"): each reach moves its own A_bar of Eq. (8) by Eq. (12)'s secant step at
-    # eta_a's final value from every fine move; the network is not changed.  Off: over 20 seeds
-    # the median after 10 fine steps goes 9.39 -> 0.00 mm but the mean after 5 / 20 goes
-    # 115.2 / 142.0 -> 121.2 / 185.2 (reaches that run away run away faster; README, Baselines)
-    fine_secant: bool = field(default=False, metadata=TEST_TIME)
     # Eq. (8) in training with a Gaussian joint perturbation (std, normalised), as sc's Eq. (24):
     # Eq. (12) learns A only along the moves it sees, so without it the part of A that moves the
     # joints without moving the hand (from the random initial A) is never corrected and theta_gamma
@@ -80,8 +69,6 @@ class KSOMOptions(SOMOptions):
 
     def check(self) -> None:
         super().check()
-        if not (math.isfinite(self.a_decay) and 0 <= self.a_decay < 1):
-            raise ConfigError(f"model.a_decay must be in [0, 1), got {self.a_decay}")
         check_explore(self.explore)
         if not (math.isfinite(self.self_motion_pull) and self.self_motion_pull >= 0):
             raise ConfigError(f"model.self_motion_pull must be a finite value >= 0, got {self.self_motion_pull}")
@@ -111,6 +98,7 @@ class KSOM(Explores, Learner):
 
     name = "ksom"
     Options = KSOMOptions
+    REMOVED_OPTIONS = {"a_decay": 0.0, "fine_secant": False}  # measured, not kept (base.Learner)
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
@@ -228,17 +216,12 @@ class KSOM(Explores, Learner):
         self._add("w", index, lr["eta_w"] * h.unsqueeze(-1), u_t.unsqueeze(1) - w)
         self._add("theta", index, lr["eta_t"] * weight, e_theta)
         self._add("A", index, (lr["eta_a"] * weight * gain.view(-1, 1, 1)).unsqueeze(-1), outer)
-        if self.a_decay > 0:  # Eq. (15) regularised: A_gamma -= eta_a (h_gamma / s) a_decay A_gamma (old A)
-            self._add("A", index, (-self.a_decay * lr["eta_a"] * hs).unsqueeze(-1), A)
         if self.theta_limit:
             # Eq. (14) with a hard limiter: theta_gamma stays inside the joint limits (§3: the SOM
             # leaves them "unless explicitly constrained using a hard-limiter"); a theta_gamma
             # outside answers every target of its cell from a clamped corner
             self.state["theta"].clamp_(-1.0, 1.0)
         return {"v1": v1, "x1": x1, "robot_moves": torch.full_like(gain, 2.0)}  # robot moves: coarse + fine
-
-    def reach_parts(self, own_query: bool = True) -> List:
-        return [Broyden(rate=self.schedules.pairs["eta_a"][1])] if self.fine_secant else []
 
     @torch.no_grad()
     def adapt(self, u: torch.Tensor, result, plant: UnitPlant, criterion=None, theta_current=None) -> None:
