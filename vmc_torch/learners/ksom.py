@@ -30,41 +30,27 @@ THETA_INITS = ("centre", "uniform")
 @dataclass
 class KSOMOptions(SOMOptions):
     """Table III's (eta_w, eta_t, eta_a, sigma) = (0.1, 0.2, 0.9, 0.1), read as final values of
-    Eq. (16), except sigma (README: the ksom ablation, scripts/ablation_ksom.sh)."""
+    Eq. (16), except sigma (its final 1.0: results/ablations.md)."""
 
-    eta_t: List[float] = field(default_factory=lambda: [1.0, 0.2])
-    # Eq. (16): a final 0.1 leaves every neuron alone (a neighbour's h is e^-50) and the neurons
-    # trapped at a joint corner never recover; 1.0 keeps them coupled (4 seeds: 444 -> 89 mm)
+    eta_t: List[float] = field(default_factory=lambda: [1.0, 0.2])  # Eq. (14)
+    # Eq. (16): a final spread of 1.0 keeps neighbours coupled, so neurons trapped at a joint corner recover
     sigma: List[float] = field(default_factory=lambda: [3.0, 1.0])
-    # §3's hard limiter on every command: without it theta_gamma drifts along the arm's self-motion
-    # (Eq. 12 never corrects A's null-space part) to |theta| >> 1 (723 mm)
+    # §3's hard limiter on every command (without it theta_gamma drifts along the arm's self-motion)
     limiter: bool = True
     theta_init: str = "centre"  # Eqs. (5), (7): initial theta_gamma at the range centre | uniform U(-1, 1)
-    # Eq. (14) followed by clamping theta_gamma to the joint limits (off: the clamp costs accuracy;
-    # 20 seeds, explored, margin 0: 37.8 -> 76.5 mm mean when on; the commands are limited anyway)
-    theta_limit: bool = False
-    # Eq. (8) in training with a Gaussian joint perturbation (std, normalised), as sc's Eq. (24):
-    # Eq. (12) learns A only along the moves it sees, so without it the part of A that moves the
-    # joints without moving the hand (from the random initial A) is never corrected and theta_gamma
-    # drifts along the self-motion (README, Baselines; 20 seeds, margin 0: explore 0 -> 0.05, 116.4
-    # -> 37.8 mm mean and 33.5 -> 5.9 median; 0.02 / 0.035 / 0.07 / 0.1: 176.4 / 74.7 / 110.2 / 103.1 mean)
+    theta_limit: bool = False  # Eq. (14) followed by clamping theta_gamma to the joint limits
+    # Eq. (8) in training plus a Gaussian joint perturbation of this std (normalised), as sc's Eq. (24),
+    # so Eq. (12) sees every joint direction and corrects A's self-motion part
     explore: float = 0.05
-    # §3's hard limiter, set inside the joint range in training: both training moves are clamped to
-    # +-(1 - train_margin), so the answers' overshoot past the pile of limited commands stays inside
-    # the real limits (20 seeds: outputs outside 25.1 % at 0, 10.0 % at 0.1, 3.1 % at 0.3, median
-    # 5.9 / 4.8 / 7.0 mm); test-time commands are limited at +-1; limiter=false: no clamp at all
+    # both training moves are clamped to +-(1 - train_margin) (test-time commands to +-1), so the
+    # answers' overshoot stays inside the real limits; limiter=false: no clamp at all
     train_margin: float = 0.1
     # Eqs. (11)-(12) with each neuron's own prediction error in the brackets (local linear maps)
-    # instead of the neighbourhood's blended one, so neighbours are pulled towards one answer and a
-    # theta map folded across redundant branches closes; needs theta_limit (without it whole maps
-    # drift past the limits: 3 of 20 seeds at 840 mm). 40 seeds, with theta_limit: mean 19.3 mm
-    # against 59.6, folded seeds 10 -> 0 (README, Baselines)
+    # instead of the neighbourhood's blended one, so a theta map folded across branches closes;
+    # use with theta_limit
     own_error: bool = False
-    # with own_error, Eq. (11)'s bracket minus k (I - A_gamma A_gamma^+) theta_gamma: each theta_gamma
-    # drawn towards the range centre along the arm's self-motion (the joint moves A_gamma's image
-    # moves leave out; gradient projection, Liegeois 1977), so a map keeps to the branch inside the
-    # limits; not in §3 (README, Baselines; 3 x 20 seeds, k 0.1: 1.4-2.9 % outside against 10.9-22.2 %
-    # with the defaults, median 7-9 mm against 5-8, no seed in 60 above 60 mm)
+    # with own_error: Eq. (11)'s bracket minus k (I - A_gamma A_gamma^+) theta_gamma, a pull towards the
+    # range centre along the arm's self-motion (gradient projection, Liegeois 1977; not in §3)
     self_motion_pull: float = 0.0
 
     def check(self) -> None:

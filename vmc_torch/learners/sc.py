@@ -123,7 +123,7 @@ def shift_quadratic(E: torch.Tensor, R: torch.Tensor, Q: torch.Tensor, M: torch.
 @dataclass
 class SCOptions(SubclusterOptions):
     """`model=sc`: §4.2's options and each change of the module docstring behind its own flag
-    (README: ablation).  TEST_TIME fields may change on a trained network (evaluate's reach.<option>)."""
+    (results/ablations.md).  TEST_TIME fields may change on a trained network (evaluate's reach.<option>)."""
 
     sigma: List[float] = field(default_factory=lambda: [3.0, 0.3])  # Eq. (16): a wide final spread contracts w
     anchor: bool = True  # Eq. (23) around the sub-cluster's own image anchor v^j
