@@ -25,12 +25,27 @@ class CameraConf:
     cameras: List[Any] = MISSING  # two camera entries, see vmc_torch.camera.TsaiCamera.from_config
 
 
+def render_schema() -> type:
+    """The rendered plant's options (vmc_torch.render.DEFAULTS: LED radius, fill share for
+    visibility, control kinematic | position, gravity, gains, settle steps)."""
+    from .render import DEFAULTS
+
+    return make_dataclass("RenderConf", [(k, type(v), field(default=v)) for k, v in DEFAULTS.items()])
+
+
+RenderConf = render_schema()
+PLANT_KINDS = ("analytic", "rendered")
+
+
 @dataclass
 class PlantConf:
     box_lo: List[float] = field(default_factory=lambda: [-0.3, 0.3, 0.0])  # m
     box_hi: List[float] = field(default_factory=lambda: [0.3, 0.8, 0.5])  # m
     noise_px: float = 0.0  # Gaussian centroid noise, px
     round_px: bool = False  # round measurements to whole pixels
+    led_offset: Optional[List[float]] = None  # m, end link frame: the end point is an LED there (vmc_torch.render)
+    kind: str = "analytic"  # analytic (FK + Tsai) | rendered (pybullet renders, the LED found in the images)
+    render: Any = field(default_factory=lambda: RenderConf())  # kind=rendered: vmc_torch.render.DEFAULTS
 
 
 @dataclass
@@ -175,11 +190,12 @@ class EvaluateApp:
     threads: int = 1  # torch CPU threads
     workers: int = 0  # isolated task on a CPU: processes, each a shard of the seeds; 0 = auto (one per core for > 2 seeds)
     compile: str = "false"  # isolated task: each chunk's reach through torch.compile: true | false | auto (= false; README speed)
-    deploy: str = "none"  # none: the plant it was trained on | imperfect: a seeded true plant with lab errors
+    deploy: str = "none"  # none: the plant it was trained on | imperfect: a seeded true plant with lab errors | rendered: pybullet renders it (vmc_torch.render)
     imperfect: ImperfectConf = field(default_factory=ImperfectConf)
+    render: RenderConf = field(default_factory=RenderConf)  # deploy=rendered
 
 
-DEPLOY = ("none", "imperfect")
+DEPLOY = ("none", "imperfect", "rendered")
 
 
 def register() -> None:
@@ -213,6 +229,8 @@ def validate_train_app(cfg) -> None:
     check_positive("workers", cfg.workers, minimum=0)  # 0: auto
     if cfg.seed < 0:
         raise ConfigError(f"seed must be >= 0, got {cfg.seed}")
+    if cfg.plant.kind not in PLANT_KINDS:
+        raise ConfigError(f"plant.kind {cfg.plant.kind!r} not supported. Available: {', '.join(PLANT_KINDS)}")
     from .learners.compiled import check_steps_per_call, compile_setting
 
     compile_setting(cfg.compile)  # true | false | auto, one line otherwise

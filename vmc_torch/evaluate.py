@@ -105,14 +105,25 @@ def main(cfg) -> None:
         imp = OmegaConf.to_container(cfg.imperfect)
         plant = make_true_plant(plant, generator=torch.Generator().manual_seed(imp.pop("seed")), **imp)
         deploy.update(plant.imperfection, seed=cfg.imperfect.seed)
+    if cfg.deploy == "rendered":  # pybullet renders the arm, the LED found in its images (vmc_torch.render)
+        from .render import RenderedUnitPlant, deploy_plant, evaluate_isolated_rendered
+
+        plant = deploy_plant(loaded.config, OmegaConf.to_container(cfg.render), device, dtype)
+        deploy.update(render=OmegaConf.to_container(cfg.render), led_offset_m=plant.led_offset)
     limiter = learner.limiter if cfg.limiter is None else cfg.limiter
     uplant = UnitPlant(plant, limiter=limiter, generator=torch.Generator(device=device).manual_seed(cfg.seed),
                        normaliser=trained_on.normaliser)
+    if cfg.deploy == "rendered":  # a look whose LED is hidden is tracked: its target dropped, never a number
+        uplant = RenderedUnitPlant(plant, limiter=limiter, normaliser=trained_on.normaliser)
     criteria = [cfg.criterion] if cfg.criterion else list(loaded.config["eval"]["criteria"])
     name = cfg.task.name
     t0 = time.perf_counter()
     report = {}
-    if name == "isolated":
+    if name == "isolated" and cfg.deploy == "rendered":
+        errors, deploy["occlusion"] = evaluate_isolated_rendered(learner, plant, cfg.n_test, criteria, cfg.fine_steps,
+                                                                 cfg.seed, cfg.chunk, limiter, trained_on.normaliser)
+        report = pipeline.reports(errors, cfg.report_step)
+    elif name == "isolated":
         errors = pipeline.evaluate_isolated(learner, plant, cfg.n_test, criteria, cfg.fine_steps, cfg.seed, cfg.chunk,
                                             limiter=limiter, noise_seed=cfg.seed, normaliser=trained_on.normaliser,
                                             workers=cfg.workers, compile=eval_compile(cfg.compile, "compile"))
@@ -126,6 +137,9 @@ def main(cfg) -> None:
                "eval_seconds": time.perf_counter() - t0, "tasks": {name: report}}
     if name != "isolated":
         results.update(extra_results)
+    if cfg.deploy == "rendered":
+        deploy.update(renders=plant.scene.renders, renders_per_second=plant.renders_per_second,
+                      looks=plant.looks, looks_unseen_share=plant.unseen_share)
     (run_dir / "results.json").write_text(json.dumps(results, indent=2))
     print_table(report, run_dir, name, tensorboard=False)
 

@@ -29,7 +29,13 @@ from .tasks import isolated_targets, run_isolated
 
 def make_plant(robot: Mapping, camera: Mapping, plant: Mapping, device="cpu", dtype=torch.float32) -> Plant:
     """The plant of a run: robot {urdf, end_link, learned_joints?}, camera {cameras: [...]},
-    plant {box_lo?, box_hi?, noise_px?, round_px?} (plain mappings)."""
+    plant {box_lo?, box_hi?, noise_px?, round_px?, led_offset?} (plain mappings).  led_offset (m,
+    end link frame): the end point is an LED there (a copy of the URDF with a link `led`,
+    vmc_torch.render.led_robot): the analytic twin of the rendered plant."""
+    if plant.get("led_offset") is not None:
+        from .render import led_robot
+
+        robot = led_robot(robot, plant["led_offset"])
     return Plant.from_config(robot, camera, plant, device=device, dtype=dtype)
 
 

@@ -96,6 +96,23 @@ def with_led(urdf: str | Path, end_link: str, offset: Sequence[float], out_dir: 
     return out
 
 
+_LED_URDFS: dict = {}  # (urdf, end_link, offset) -> (TemporaryDirectory, Path): one copy a process
+
+
+def led_robot(robot_cfg, offset: Sequence[float]) -> dict:
+    """The robot config whose end point is the LED: `robot_cfg` {urdf, end_link, learned_joints?}
+    with urdf the copy `with_led` writes (kept for the process's life) and end_link `led`."""
+    from .paths import resolve_urdf
+
+    urdf = str(resolve_urdf(robot_cfg["urdf"]))
+    end = robot_cfg.get("end_link", "tool")
+    key = (urdf, end, tuple(float(v) for v in offset))
+    if key not in _LED_URDFS:
+        tmp = tempfile.TemporaryDirectory(prefix="vmc_led_")
+        _LED_URDFS[key] = (tmp, with_led(urdf, end, offset, tmp.name))
+    return {"urdf": str(_LED_URDFS[key][1]), "end_link": LED_LINK, "learned_joints": robot_cfg.get("learned_joints")}
+
+
 def _view_matrix(cam) -> list:
     """pybullet's (OpenGL, column-major) view matrix of a Tsai camera: camera x right, y down,
     z forward (Tsai) -> OpenGL's x right, y up, looking along -z: diag(1, -1, -1) [R T]."""
@@ -299,7 +316,6 @@ class RenderedPlant:
         self.box_lo, self.box_hi, self.noise, self.normaliser = model.box_lo, model.box_hi, model.noise, model.normaliser
         self.looks = 0  # configurations rendered (two images each)
         self.unseen = 0  # of which the LED was not seen in both images
-        self._tmpdir = None
 
     @classmethod
     def build(cls, robot_cfg, camera_cfg, plant_cfg, render_cfg=None, device="cpu", dtype=torch.float32,
@@ -307,22 +323,18 @@ class RenderedPlant:
         """From plain mappings: robot {urdf, end_link, learned_joints?}, camera {cameras}, plant
         {box_lo?, box_hi?} and render (DEFAULTS' keys). led_offset (m, end link frame): the LED's
         place; None: robot_cfg's `led_offset`, else (0, 0, 0)."""
-        from .paths import resolve_urdf
-
         render_cfg = {**DEFAULTS, **dict(render_cfg or {})}
         unknown = set(render_cfg) - set(DEFAULTS)
         if unknown:
             raise ConfigError(f"unknown rendered-plant options {sorted(unknown)}. Available: {', '.join(DEFAULTS)}")
-        offset = led_offset if led_offset is not None else (robot_cfg.get("led_offset") or (0.0, 0.0, 0.0))
-        tmp = tempfile.TemporaryDirectory(prefix="vmc_rendered_")
-        urdf = with_led(resolve_urdf(robot_cfg["urdf"]), robot_cfg.get("end_link", "tool"), offset, tmp.name)
-        twin = {"urdf": str(urdf), "end_link": LED_LINK, "learned_joints": robot_cfg.get("learned_joints")}
+        if led_offset is None:
+            led_offset = robot_cfg.get("led_offset") or dict(plant_cfg).get("led_offset") or (0.0, 0.0, 0.0)
+        twin = led_robot(robot_cfg, led_offset)
         plant_cfg = {k: v for k, v in dict(plant_cfg).items() if k in ("box_lo", "box_hi")}  # the images are the sensor
         model = Plant.from_config(twin, camera_cfg, plant_cfg, device=device, dtype=dtype)
-        scene = LedScene(urdf, model.robot.joint_names, model.rig, **render_cfg)
+        scene = LedScene(twin["urdf"], model.robot.joint_names, model.rig, **render_cfg)
         out = cls(model, scene)
-        out._tmpdir = tmp  # the URDF copy lives as long as the plant
-        out.led_offset = [float(v) for v in offset]
+        out.led_offset = [float(v) for v in led_offset]
         return out
 
     # -- what the Plant API passes through ------------------------------------------------------
@@ -369,6 +381,10 @@ class RenderedPlant:
         vis = np.empty(full.shape[0], dtype=bool)
         images = []
         for i, q in enumerate(full):  # renders: one configuration at a time, on the host
+            if not np.isfinite(q).all():  # a command computed from an unseen look: no move, no number
+                u[i], x[i], vis[i] = np.nan, np.nan, False
+                images.append([])
+                continue
             self.scene.set_joints(q)
             u[i], x[i], seen, ims = self.scene.measure(keep_images)
             vis[i] = bool(seen.all())
@@ -388,6 +404,9 @@ class RenderedPlant:
         full = self.robot.full_angles(theta.detach().to(torch.float64)).reshape(-1, len(self.robot.joint_names)).cpu().numpy()
         x = np.empty((full.shape[0], 3))
         for i, q in enumerate(full):
+            if not np.isfinite(q).all():
+                x[i] = np.nan
+                continue
             self.scene.set_joints(q)
             x[i] = self.scene.led_position()
         return torch.as_tensor(x, device=theta.device, dtype=theta.dtype).reshape(*lead, 3)
@@ -426,20 +445,59 @@ class RenderedPlant:
 
 
 class RenderedUnitPlant(UnitPlant):
-    """vmc_torch.learners.UnitPlant over a RenderedPlant: observe renders. A look whose LED is not
-    seen in both images gives NaN (unit) pixels, so whatever it touches is NaN and the caller
-    drops it (the plant's `unseen` counts such looks)."""
+    """vmc_torch.learners.UnitPlant over a RenderedPlant: observe renders.
+
+    A look whose LED is not seen in both images must not become a result. The learners' tensor
+    steps cannot branch on it (and a NaN would break their SVDs), so the look returns a stand-in
+    (the analytic twin's pixels of pybullet's LED position) and is *tracked*: after `track(lead)`,
+    `tainted` [lead] bool marks the batch rows (e.g. [S, T] seeds x targets) that any unseen look
+    touched: a look of that leading shape marks its own rows; a 2-D look [K, n] (a probe of some
+    rows: its rows lie within a probe step of rows looked at before) marks the rows it comes from;
+    any other look that is unseen marks every row. The caller drops (evaluation) or undoes
+    (training) tainted rows."""
 
     def __init__(self, plant: RenderedPlant, limiter: bool = True, normaliser=None):
         super().__init__(plant, limiter=limiter, generator=None, normaliser=normaliser)
+        self.tainted: Optional[torch.Tensor] = None
+        self._lead: tuple = ()
+        self._recent: list = []
 
     def without_stream(self) -> "RenderedUnitPlant":
         return self
 
+    def track(self, lead: Sequence[int]) -> None:
+        """Start marking rows of leading shape `lead` (clears `tainted`)."""
+        self._lead = tuple(int(v) for v in lead)
+        self._recent = []
+        self.tainted = torch.zeros(self._lead, dtype=torch.bool, device=self.plant.device)
+
     def observe(self, theta_unit: torch.Tensor):
-        """Move and look: theta_unit [..., n] -> (u_unit [..., 4], NaN where unseen; x [..., 3] m)."""
-        u, x, _ = self.plant.look(self.norm.theta_from_unit(theta_unit))
+        """Move and look: theta_unit [..., n] -> (u_unit [..., 4], x [..., 3] m); unseen looks
+        give the stand-in and are tracked (see the class docstring)."""
+        u, x, seen = self.plant.look(self.norm.theta_from_unit(theta_unit))
+        hidden = ~seen
+        if bool(hidden.any()):  # (host sync: the rendered plant's loop runs on the host anyway)
+            with torch.no_grad():
+                stand_in = self.plant.model.project(x.to(self.plant.dtype)).to(u)
+            u = torch.where(hidden.unsqueeze(-1), stand_in, u)
+        if self.tainted is not None:
+            self._mark(theta_unit, hidden)
         return self.norm.u_to_unit(u), x
+
+    def _mark(self, theta_unit: torch.Tensor, hidden: torch.Tensor) -> None:
+        lead, n = tuple(theta_unit.shape[:-1]), theta_unit.shape[-1]
+        flat = self.tainted.view(-1)
+        if lead == self._lead:
+            flat |= hidden.reshape(-1)
+            self._recent = (self._recent + [theta_unit.detach().reshape(-1, n)])[-3:]
+        elif theta_unit.dim() == 2 and self._recent:
+            if bool(hidden.any()):
+                rows = theta_unit.detach()[hidden]  # [h, n]
+                recent = torch.stack(self._recent)  # [r, B, n]
+                d = (rows[:, None, None, :] - recent[None]).abs().amax(-1).amin(1)  # [h, B]
+                flat[d.argmin(-1)] = True
+        elif bool(hidden.any()):
+            flat[:] = True
 
 
 # ---------------------------------------------------------------------------------------------
@@ -485,3 +543,170 @@ def check_against_model(plant: RenderedPlant, n: int, generator: Optional[torch.
     return {"drawn": int(n), "seen": int(seen.sum()), "px": d.norm(dim=-1),
             "px_image": torch.stack([d[:, :2].norm(dim=-1), d[:, 2:].norm(dim=-1)], -1),
             "mm": 1000 * (x.to(torch.float64) - x_model)[seen].norm(dim=-1)}
+
+
+# ---------------------------------------------------------------------------------------------
+# training and isolated targets on the rendered plant (occlusion: skipped, never a number)
+# ---------------------------------------------------------------------------------------------
+def renders_per_second(plant: RenderedPlant, n: int = 8, generator: Optional[torch.Generator] = None) -> float:
+    """Measured on n random configurations of the box (2 renders each), for cost estimates."""
+    theta = plant.model.sample_where(n, plant.model.valid, generator or torch.Generator().manual_seed(0))[0]
+    renders, seconds = plant.scene.renders, plant.scene.render_seconds
+    plant.look(theta)
+    return (plant.scene.renders - renders) / max(plant.scene.render_seconds - seconds, 1e-9)
+
+
+def _restore_seeds(state: dict, before: dict, bad: torch.Tensor) -> None:
+    """Put back, in place, the state of the seeds `bad` [S] bool from `before` (a step that used an
+    unseen look is undone). A bank that grew in the step keeps its new rows zero for them (their
+    counts are restored, so those rows are outside the mask)."""
+    for k, v in state.items():
+        old = before[k]
+        if v.shape == old.shape:
+            v[bad] = old[bad]
+        else:
+            region = (bad,) + tuple(slice(0, d) for d in old.shape[1:])
+            v[bad] = 0
+            v[region] = old[bad]
+
+
+def train_rendered(plant: RenderedPlant, model, seeds: Sequence[int], n_train: int, progress: bool = False):
+    """pipeline.train's work on the rendered plant, eagerly (pybullet renders inside each look):
+    each seed's training data are configurations whose LED is seen (unseen draws skipped); a step
+    that used an unseen look (RenderedUnitPlant.tainted) is undone for that seed and counted.
+    Random streams as pipeline's (generator 4 s + k). -> (pipeline.Trained, {"skipped_steps": [S],
+    "skipped_step_share", "renders", "render_seconds", "renders_per_second", ...})."""
+    from .learners import build_learner
+    from .pipeline import Trained, draw_streams, make_training_data, model_options, seed_generators
+
+    seeds = list(seeds)
+    name, options = model_options(model)
+    learner = build_learner(name, len(seeds), n_train, plant.n_joints, plant.device, plant.dtype, **options)
+    learner.init_state(seed_generators(seeds, plant.device, 0))
+    if learner.model_based:
+        learner.set_model(plant.model)
+        learner.fit()
+        return Trained(learner, plant, 0.0, 0.0), {}
+    t0 = time.perf_counter()
+    looks0, unseen0 = plant.looks, plant.unseen
+    theta, x, u = make_training_data(plant, seeds, n_train)  # rendered: the LED's measured pixels
+    data_seconds = time.perf_counter() - t0
+    data_unseen = (plant.unseen - unseen0) / max(plant.looks - looks0, 1)
+    norm = plant.normaliser
+    u_unit, theta_unit = norm.u_to_unit(u), norm.theta_to_unit(theta)
+    uplant = RenderedUnitPlant(plant, limiter=learner.limiter)
+    streams = draw_streams(learner, seeds, n_train)
+    S = len(seeds)
+    skipped = torch.zeros(S, dtype=torch.long)
+    moves = torch.zeros(S, dtype=torch.float64)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_train, desc=f"train {name} x{S} (rendered)", unit="step", mininterval=1.0)
+    looks1, unseen1 = plant.looks, plant.unseen
+    t0 = time.perf_counter()
+    for t in range(n_train):  # the host loop of a rendered plant: one step, then its check
+        before = {k: v.clone() for k, v in learner.state.items()}
+        uplant.track((S,))
+        out = learner.train_step(t, u_unit[:, t], theta_unit[:, t], uplant, **{k: v[:, t] for k, v in streams.items()})
+        bad = uplant.tainted
+        if bool(bad.any()):
+            _restore_seeds(learner.state, before, bad)
+        skipped += bad.cpu().long()
+        if "robot_moves" in out:
+            moves += out["robot_moves"].detach().cpu().to(torch.float64)
+        if bar is not None:
+            bar.update(1)
+    train_seconds = time.perf_counter() - t0
+    if bar is not None:
+        bar.close()
+    learner.robot_moves_per_sample = (moves / max(n_train, 1)).to(device=plant.device, dtype=plant.dtype)
+    learner.compiled, learner.compile_seconds = False, 0.0
+    learner.compact()
+    info = {"skipped_steps": skipped.tolist(), "skipped_step_share": float(skipped.sum()) / (S * n_train),
+            "data_unseen_share": data_unseen,
+            "step_looks_unseen_share": (plant.unseen - unseen1) / max(plant.looks - looks1, 1),
+            "renders": plant.scene.renders, "render_seconds": plant.scene.render_seconds,
+            "renders_per_second": plant.renders_per_second}
+    return Trained(learner, plant, data_seconds, train_seconds), info
+
+
+def evaluate_isolated_rendered(learner, plant: RenderedPlant, n_test: int, criteria, fine_steps: int,
+                               seed: int = 12345, chunk: int = 8192, limiter: Optional[bool] = None,
+                               normaliser=None):
+    """§5.3.1 on the rendered plant: targets are the LED's measured pixels at n_test random
+    configurations where it is seen (x: pybullet's LED position); the lazy arm's current pose an
+    independent draw of the analytic twin. Every look renders; a target any of whose looks (any
+    seed, any step, probes included: RenderedUnitPlant.tainted) was unseen is dropped for that
+    criterion, never averaged.
+    -> ({criterion: reach_errors dict over the kept targets}, occlusion info)."""
+    from .metrics import TARGET_DIM, concat_targets, reach_errors
+
+    g = torch.Generator(device=plant.device).manual_seed(seed)
+    looks0, unseen0 = plant.looks, plant.unseen
+    _, x, u = plant.sample_workspace(n_test, g)
+    drawn_unseen = (plant.unseen - unseen0) / max(plant.looks - looks0, 1)
+    theta_c, _, _ = plant.model.sample_workspace(n_test, g)
+    targets = {"x": x, "u": u, "theta_current": theta_c}
+    uplant = RenderedUnitPlant(plant, limiter=learner.limiter if limiter is None else limiter, normaliser=normaliser)
+    looks1, unseen1 = plant.looks, plant.unseen
+    norm, S, T = uplant.norm, learner.n_seeds, n_test
+    u_half = norm.u_half.to(plant.dtype)
+    step = max(1, chunk // S)
+    kept, lost = {}, {}
+    for c in criteria:  # tasks.run_isolated's loop, each chunk's reach tracked for unseen looks
+        parts, tainted = [], []
+        for a in range(0, T, step):
+            x_c, u_px = targets["x"][a:a + step], targets["u"][a:a + step]
+            u_c = norm.u_to_unit(u_px).expand(S, -1, -1)
+            tc = norm.theta_to_unit(targets["theta_current"][a:a + step]).expand(S, -1, -1)
+            uplant.track(u_c.shape[:-1])
+            parts.append(reach_errors(learner.reach(u_c, uplant, c, tc, fine_steps), x_c, u_px, u_half))
+            tainted.append(uplant.tainted.clone())
+        e = concat_targets(parts)
+        ok = ~torch.cat(tainted, dim=1).any(dim=0)  # [T]: no seed's reach saw an unseen look
+        index = ok.nonzero().squeeze(-1)
+        name = c if isinstance(c, str) else getattr(c, "__name__", "custom")
+        kept[name] = {k: v.index_select(TARGET_DIM[k], index.to(v.device)) for k, v in e.items()}
+        lost[name] = 1.0 - index.numel() / T
+    info = {"target_draws_unseen_share": drawn_unseen, "targets_lost_share": lost,
+            "reach_looks_unseen_share": (plant.unseen - unseen1) / max(plant.looks - looks1, 1),
+            "n_test": n_test, "renders": plant.scene.renders, "renders_per_second": plant.renders_per_second,
+            "led_offset_m": plant.led_offset, "led_radius_m": plant.scene.led_radius,
+            "control": plant.scene.control}
+    return kept, info
+
+
+def deploy_plant(config, render_cfg=None, device="cpu", dtype=torch.float32) -> RenderedPlant:
+    """deploy=rendered: the rendered plant of a checkpoint's run config (plain mappings: robot,
+    camera, plant), whose end point must be an LED (plant.led_offset); render_cfg: DEFAULTS' keys."""
+    plant_cfg = dict(config.get("plant") or {})
+    if plant_cfg.get("led_offset") is None:
+        raise ConfigError("deploy=rendered needs a checkpoint whose end point is an LED: train it with "
+                          "plant.led_offset=[x,y,z] (m, end link frame; e.g. [0,0,0.03] for the PowerCube)")
+    return RenderedPlant.build(config["robot"], config["camera"], plant_cfg, render_cfg, device=device, dtype=dtype,
+                               led_offset=plant_cfg["led_offset"])
+
+
+def train_on_rendered(robot_cfg, camera_cfg, plant_cfg, model, seeds: Sequence[int], n_train: int, n_test: int,
+                      n_looks_per_test: int, device="cpu", dtype=torch.float32, progress: bool = False):
+    """`python -m vmc_torch.train plant=rendered`'s work: the rendered plant, its cost in renders
+    and seconds printed before training starts (a lower bound: learners that re-observe moved
+    centres look more often), then train_rendered. n_looks_per_test: looks per isolated target
+    of the evaluation that follows (criteria x (1 + fine steps)).
+    -> (RenderedPlant, pipeline.Trained, info dict for results.json)."""
+    import sys
+
+    plant = RenderedPlant.build(robot_cfg, camera_cfg, plant_cfg, plant_cfg.get("render"), device=device, dtype=dtype)
+    rate = renders_per_second(plant)
+    S = len(seeds)
+    looks = {"data": int(S * n_train * 1.25), "steps": 2 * S * n_train, "evaluation": n_test * (2 + S * n_looks_per_test)}
+    renders = 2 * sum(looks.values())
+    print(f"plant=rendered: about {renders:,} renders ({', '.join(f'{k} {2 * v:,}' for k, v in looks.items())}) "
+          f"at {rate:.0f} renders/s measured here: about {renders / rate:,.0f} s before anything else",
+          file=sys.stderr, flush=True)
+    run, info = train_rendered(plant, model, seeds, n_train, progress=progress)
+    info["estimated_renders"] = renders
+    return plant, run, info
+
