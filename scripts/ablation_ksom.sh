@@ -3,7 +3,7 @@
 # vmc_torch/learners/ksom.py), the defaults before the explored fine move, the training margin's
 # sweep, then one change each from the defaults without the margin (no_margin), the own-error
 # brackets of Eqs. (11)-(12) on the defaults (and with the self-motion pull), and the old
-# config. 20 seeds (the standard SOM is chaotic: four seeds decide little, README Baselines),
+# config. 20 seeds (the standard SOM is chaotic: four seeds decide little, results/baselines.md),
 # 50,000 training samples, 5,000 test targets, 5 fine steps, eager (compile=false: the compiled
 # step rounds differently on each CPU, and the standard SOM turns a rounding into another network).
 #   bash scripts/ablation_ksom.sh [OUT_DIR]      (about 80 minutes on a 2-core CPU)
@@ -12,8 +12,7 @@ out=${1:-outputs/ablation_ksom}
 train() { name=$1; shift; python -m vmc_torch.train model=ksom n_seeds=20 eval.n_test=5000 compile=false \
   log.progress=false log.figures=false log.tensorboard=false hydra.run.dir=$out/$name "$@"; }
 train defaults
-train before model.explore=0 model.a_decay=0.1 model.train_margin=0
-train decay model.train_margin=0 model.a_decay=0.1
+train before model.explore=0 model.train_margin=0
 train no_margin model.train_margin=0
 train margin003 model.train_margin=0.03
 train margin006 model.train_margin=0.06
@@ -44,7 +43,7 @@ from pathlib import Path
 print("| variant (20 seeds) | mean mm (fine 1) | median (fine 1) | mean (fine 5) | median (fine 5) "
       "| seeds 0-3 mean (fine 1) | seeds above 60 mm | limit violations |")
 print("|---|---|---|---|---|---|---|---|")
-for name in ("defaults", "before", "decay", "no_margin", "margin003", "margin006", "margin015", "margin03", "margin045",
+for name in ("defaults", "before", "no_margin", "margin003", "margin006", "margin015", "margin03", "margin045",
              "explore002", "explore0035", "explore007", "explore01", "theta_limit", "eta_a", "eta_t", "sigma05", "sigma2",
              "sigma4", "a_init0", "no_limiter", "own_error", "own_error_alone", "self_motion_pull",
              "pull_margin02", "old"):

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# Ablation of model=sc (README): each row turns one change off from the defaults; 2 seeds, 50,000
+# Ablation of model=sc (results/ablations.md): each row turns one change off from the defaults; 2 seeds, 50,000
 # training samples, 5,000 test targets. Training-time changes are trained; test-time options
-# (reach.<option>) are evaluated on the default run's checkpoint (restarts, off by default, is turned on).
+# (reach.<option>) are evaluated on the default run's checkpoint.
 #   bash scripts/ablation_sc.sh [OUT_DIR]      (about 25 minutes on a 2-core CPU)
 set -euo pipefail
 out=${1:-outputs/ablation}
@@ -23,14 +23,11 @@ evaluate no_broyden reach.broyden=false
 evaluate backtracks0 reach.backtracks=0
 evaluate no_limit_aware reach.limit_aware=false
 evaluate probe0 reach.probe=0
-evaluate restarts2 reach.restarts=2
-evaluate restarts_only reach.probe=0 reach.restarts=2
 evaluate error_ratio0 reach.max_error_ratio=0
 evaluate fine_anchor reach.fine_point=anchor
-python scripts/ablation_table.py "sc, all changes=$out/all" "quadratic off (linear RLS)=$out/linear" \
+python -m vmc_torch.aggregate --table ablation "sc, all changes=$out/all" "quadratic off (linear RLS)=$out/linear" \
   "anchor off (linear)=$out/no_anchor" "jacobian eq26 (linear)=$out/eq26" "explore 0=$out/no_explore" \
   "final sigma 1.5 (Table III)=$out/sigma15" "min_moves 0=$out/min_moves0" \
   "anchor_radius 0=$out/radius0" "max_cond_ratio 0=$out/cond_off" "broyden off=$out/no_broyden" \
   "backtracks 0=$out/backtracks0" "limit_aware off=$out/no_limit_aware" "probe 0=$out/probe0" \
-  "restarts 2 (on)=$out/restarts2" "probe 0, restarts 2=$out/restarts_only" \
   "max_error_ratio 0=$out/error_ratio0" "fine_point anchor=$out/fine_anchor" "sc_paper (no change)=$out/sc_paper"

@@ -12,7 +12,7 @@ for model in sc sc_paper ksom; do
 done
 # the model-based reference learns nothing, so one "seed" is all of it
 python -m vmc_torch.train model=ibvs log.progress=false hydra.run.dir=$out/ibvs
-python scripts/table3.py $out/sc_s20 $out/sc_paper_s20 $out/ksom_s20 $out/ibvs
+python -m vmc_torch.aggregate --table table3 $out/sc_s20 $out/sc_paper_s20 $out/ksom_s20 $out/ibvs
 for model in sc sc_paper ksom; do
   python - "$out" "$model" <<'PY'
 import json, sys

@@ -6,6 +6,9 @@ that differ between runs (read from each run's .hydra/overrides.yaml; the seed i
 averaged over), with mean and std over every seed of every run and the number of runs. Runs of
 different plants or protocols (n_train, n_test, fine steps) are never averaged together: they
 are separate rows, and the columns say why.
+
+`--table table3 RUN_DIR...` or `--table ablation LABEL=RUN_DIR...` prints one of the paper's
+tables from the runs instead (vmc_torch.tables).
 """
 from __future__ import annotations
 
@@ -126,10 +129,20 @@ def _fmt(v, nd=2):
 
 
 def main(argv=None) -> None:
+    from .tables import TABLES
+
     p = argparse.ArgumentParser(prog="python -m vmc_torch.aggregate", description=__doc__.splitlines()[0])
     p.add_argument("dirs", nargs="+", type=Path, help="run or sweep directories (searched recursively)")
     p.add_argument("--out", type=Path, default=None, help="where aggregate.md / .csv go (default: the first DIR)")
+    p.add_argument("--table", choices=sorted(TABLES), default=None,
+                   help="print one of the paper's tables instead (vmc_torch.tables): table3 RUN_DIR..., "
+                        "ablation LABEL=RUN_DIR... (Markdown on stdout)")
+    p.add_argument("--step", type=int, default=1, help="--table: fine steps after the coarse move (Table III: 1)")
     args = p.parse_args(argv)
+    if args.table:
+        text = TABLES[args.table]([str(d) for d in args.dirs], args.step)
+        print(text, end="")
+        return
     runs = find_runs(args.dirs)
     if not runs:
         print(f"error: no results.json under {', '.join(map(str, args.dirs))}", file=sys.stderr)

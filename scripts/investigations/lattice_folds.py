@@ -3,7 +3,7 @@ of a ksom checkpoint: a seed whose theta map is folded across redundant branches
 neighbour pairs that jump by more than --fold (normalised joint units) while its w map is as
 ordered as any other seed's (README, Baselines: the trapped seeds).
 
-    python scripts/lattice_folds.py outputs/ksom/<run>/checkpoint.safetensors [--fold 1.0]
+    python scripts/investigations/lattice_folds.py outputs/ksom/<run>/checkpoint.safetensors [--fold 1.0]
 
 If the run's results.json sits beside the checkpoint, its per-seed mean error after the report
 step (isolated targets, criterion la) is printed beside each seed.

@@ -3,8 +3,8 @@ a many-seed run, each scored as the run of those k seeds would be (the seeds are
 subset's reaches are the k-seed run's: seeds 0-3 of a 20-seed ksom run give the 4-seed run's
 39.17 mm to the digit).
 
-    PYTHONPATH=. python scripts/seed_draws.py outputs/<ksom run>/checkpoint.safetensors
-    PYTHONPATH=. python scripts/seed_draws.py CHECKPOINT --draw 4 --n-test 5000 --criterion la
+    PYTHONPATH=. python scripts/investigations/seed_draws.py outputs/<ksom run>/checkpoint.safetensors
+    PYTHONPATH=. python scripts/investigations/seed_draws.py CHECKPOINT --draw 4 --n-test 5000 --criterion la
 
 For each subset: the mean and median Cartesian error after --report fine steps (1), the mean
 after --later fine steps (5) and the share of reaches outside the limits up to --report (the

@@ -2,7 +2,7 @@
 (the defaults before issue 13), eager, one process, one torch thread, alternating so both see the
 same load (through vmc_torch.pipeline.train, as the entry point trains):
 
-    PYTHONPATH=. python scripts/bench_sc_quadratic.py [n_train] [n_seeds] [repeats]   (10000 2 2)
+    PYTHONPATH=. python scripts/investigations/bench_sc_quadratic.py [n_train] [n_seeds] [repeats]   (10000 2 2)
 """
 import sys
 

@@ -2,7 +2,7 @@
 linearisation distance ||u - v^j||, the coarse error, the Jacobian's quality at the landing point
 (the image residual (I - J A) e0 of the fine step, J measured on the plant for diagnosis only),
 an oracle fine step with A = pinv(J) from the same landing, the limits.  Binned by quantile of the
-one-step error.  usage: PYTHONPATH=. python scripts/diagnose_one_step.py CHECKPOINT [n_test] [k=v ...]"""
+one-step error.  usage: PYTHONPATH=. python scripts/investigations/diagnose_one_step.py CHECKPOINT [n_test] [k=v ...]"""
 import sys
 
 import torch

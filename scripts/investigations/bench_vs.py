@@ -1,5 +1,5 @@
 """Side-by-side train_seconds of two source trees in one invocation (alternating runs, so both
-see the same load): `python scripts/bench_vs.py BASE_TREE NEW_TREE --n-train 5000`.
+see the same load): `python scripts/investigations/bench_vs.py BASE_TREE NEW_TREE --n-train 5000`.
 Each run is a fresh `python -c` with PYTHONPATH=<tree> calling vmc_torch.pipeline.train."""
 import argparse
 import json
