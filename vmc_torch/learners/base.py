@@ -288,7 +288,8 @@ class Learner:
             x_train: Optional[torch.Tensor] = None,
             on_log: Optional[Callable[[int, Dict[str, torch.Tensor]], None]] = None, log_every: int = 1000,
             progress=None, t_offset: int = 0, streams: Optional[Dict[str, torch.Tensor]] = None,
-            compile: bool = False, sync_check: bool = False, steps_per_call: int = 1) -> None:
+            compile: bool = False, sync_check: bool = False, steps_per_call: int = 1,
+            stop: Optional[Callable[[int], bool]] = None) -> None:
         """Train on the data streams u_train [S, N, 4], theta_train [S, N, 6] (unit), one sample per
         seed per step.  on_log(t, means) gets per-seed running means [S] every log_every steps:
         err_px (the step's fine move vs its target) and, given x_train [S, N, 3] m, err_mm.
@@ -298,7 +299,11 @@ class Learner:
         steps_per_call: compiled, and where the learner does not look ahead, this many steps per
         call of one graph (`steps`; each chunk of prepare_chunk is cut to a multiple of it, and
         the steps left at the end of training run eagerly).
-        sync_check (CUDA): every step runs under torch.cuda.set_sync_debug_mode("error")."""
+        sync_check (CUDA): every step runs under torch.cuda.set_sync_debug_mode("error").
+        stop(t): asked after each step (block) with the steps done, t_offset included; True ends
+        fit there (a checkpoint, an interrupt: vmc_torch.resume).  After fit, `steps_done` is the
+        steps this call ran and `robot_moves` [S] their robot moves (summed); log points stay at
+        multiples of log_every from step 0 whatever t_offset is."""
         from .compiled import StepRunner, check_steps_per_call
 
         streams = streams or {}
@@ -323,7 +328,7 @@ class Learner:
         t_steps, u_steps, theta_steps = ts.unbind(0), u_train.unbind(1), theta_train.unbind(1)
         stream_steps = {k: v.unbind(1) for k, v in streams.items()}
         outputs: List[Dict[str, torch.Tensor]] = []  # a step's [S, ...] or a block's [k, S, ...]
-        t, next_check, next_log = 0, 0, min(log_every, N)
+        t, next_check, next_log = 0, 0, min(log_every - t_offset % log_every, N)
         self.end_lookahead()  # the first step: the chunk's window (no step has looked ahead for it)
         with step.loop():
             while t < N:
@@ -362,7 +367,12 @@ class Learner:
                         means.update({k: v.mean(0) for k, v in stats.items()})
                         with step.paused():  # a callback's own compiled code checks every guard
                             on_log(t + t_offset, means)
+                if stop is not None and stop(t + t_offset):
+                    break
         self.end_lookahead()  # a step after fit is not the one the last step looked ahead to
+        if outputs and "robot_moves" in outputs[0]:  # stopped between log points: the steps since the last
+            robot_moves = robot_moves + torch.cat([o["robot_moves"].view(-1, S) for o in outputs]).sum(0)
+        self.steps_done, self.robot_moves = t, robot_moves
         self.robot_moves_per_sample = robot_moves / max(N, 1)  # [S] robot moves per training sample
         self.compile_seconds = step.compile_seconds
         self.compiles = step.compiles  # the shape keys that compiled (one graph each)
