@@ -21,6 +21,8 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Dict, List, Sequence
 
+from .checkpoint import atomic_path, write_atomic
+
 PROTOCOL = ("plant", "n_train", "n_test")  # results.json keys that must agree to be averaged
 IGNORED = ("seed", "n_seeds", "workers", "threads", "checkpoint")  # averaged over, or no effect on results
 
@@ -104,7 +106,7 @@ def _std(v):
 
 def write(out_dir: Path, cols: List[str], table: List[Dict], n_runs: int, dirs: Sequence[Path]) -> None:
     stats = ["runs", "seeds", "mm_mean", "mm_std", "mm_median_mean", "px_mean", "limit_violations", "report_step"]
-    with (out_dir / "aggregate.csv").open("w", newline="") as fh:
+    with atomic_path(out_dir / "aggregate.csv") as tmp, tmp.open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(cols + ["step", "mm_mean_at_step"] + stats)
         for r in table:
@@ -121,7 +123,7 @@ def write(out_dir: Path, cols: List[str], table: List[Dict], n_runs: int, dirs: 
                                              _fmt(r["mm_median_mean"]), _fmt(r["px_mean"]),
                                              _fmt(r["limit_violations"], 4), " / ".join(_fmt(v) for v in r["mm_by_step"])]
         lines.append("| " + " | ".join(cells) + " |")
-    (out_dir / "aggregate.md").write_text("\n".join(lines) + "\n")
+    write_atomic(out_dir / "aggregate.md", "\n".join(lines) + "\n")
 
 
 def _fmt(v, nd=2):

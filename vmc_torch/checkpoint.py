@@ -1,18 +1,23 @@
 """Checkpoints: tensors only (safetensors), with the config and a plant fingerprint in metadata.
 
 Nothing is ever unpickled; a corrupt file or one from another learner, lattice or plant is
-refused with one line.
+refused with one line.  Every file a user or a later run reads (checkpoints, results.json,
+aggregate.md/csv, trajectory CSVs) is written through `atomic_path`: a reader sees the previous
+file or the new one, never half of one.
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
+import os
 from pathlib import Path
-from typing import Dict, Tuple
-
-import torch
+from typing import TYPE_CHECKING, Dict, Iterator, Tuple
 
 from .errors import CheckpointError
+
+if TYPE_CHECKING:  # (no torch import at run time: aggregate writes through atomic_path without it)
+    import torch
 
 FORMAT = "vmc_torch/1"
 
@@ -41,11 +46,53 @@ def plant_fingerprint(plant) -> str:
     return h.hexdigest()[:16]
 
 
+TEMP_MARK = ".tmp-"  # in the name of a file being written (`atomic_path`); readers skip such names
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """`with atomic_path(p) as tmp: write(tmp)`: the writer fills a temporary file in p's folder
+    (`.<name>.tmp-<pid>`), which is flushed to disk and renamed onto p (os.replace, atomic on
+    one file system) when the block ends; an error (or a kill) leaves p as it was."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}{TEMP_MARK}{os.getpid()}")
+    try:
+        yield tmp
+        fd = os.open(tmp, os.O_RDONLY)
+        try:  # the data on disk before the name points at it (a power cut leaves no empty file)
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def write_atomic(path: str | Path, text: str | bytes) -> None:
+    """Write a text (or bytes) file through `atomic_path`."""
+    with atomic_path(path) as tmp:
+        if isinstance(text, bytes):
+            tmp.write_bytes(text)
+        else:
+            tmp.write_text(text)
+
+
+def remove_stale_temps(folder: str | Path) -> None:
+    """Delete temporary files a killed writer left in `folder` (names with TEMP_MARK)."""
+    for p in Path(folder).glob(f".*{TEMP_MARK}*"):
+        with contextlib.suppress(OSError):
+            p.unlink()
+
+
 def save(path: str | Path, state: Dict[str, torch.Tensor], meta: Dict) -> None:
+    """A safetensors file of `state` (moved to the CPU) with `meta` (JSON) in its metadata, written
+    atomically."""
     from safetensors.torch import save_file
 
     tensors = {k: v.detach().contiguous().cpu() for k, v in state.items()}
-    save_file(tensors, str(path), metadata={"format": FORMAT, "meta": json.dumps(meta, sort_keys=True, default=str)})
+    with atomic_path(path) as tmp:
+        save_file(tensors, str(tmp), metadata={"format": FORMAT, "meta": json.dumps(meta, sort_keys=True, default=str)})
 
 
 def load(path: str | Path) -> Tuple[Dict[str, torch.Tensor], Dict]:

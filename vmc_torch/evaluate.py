@@ -22,6 +22,7 @@ import torch
 from omegaconf import OmegaConf
 
 from . import pipeline
+from .checkpoint import atomic_path, write_atomic
 from .cli import entry_point, print_table, start_run
 from .config import eval_compile, validate_evaluate_app
 from .imperfect import make_true_plant
@@ -35,7 +36,7 @@ TRAJECTORIES = {"line": lambda cfg, plant: line_points(cfg.task.n_points or 600)
 
 def write_trajectory(path: Path, points, errors, theta, plant, seeds) -> None:
     reached = plant.position(theta)  # [S, P, 3]
-    with path.open("w", newline="") as fh:
+    with atomic_path(path) as tmp, tmp.open("w", newline="") as fh:
         out = csv.writer(fh)
         out.writerow(["seed", "point", "target_x", "target_y", "target_z", "reached_x", "reached_y", "reached_z"]
                      + [f"theta{j + 1}" for j in range(theta.shape[-1])])
@@ -140,7 +141,7 @@ def main(cfg) -> None:
     if cfg.deploy == "rendered":
         deploy.update(renders=plant.scene.renders, renders_per_second=plant.renders_per_second,
                       looks=plant.looks, looks_unseen_share=plant.unseen_share)
-    (run_dir / "results.json").write_text(json.dumps(results, indent=2))
+    write_atomic(run_dir / "results.json", json.dumps(results, indent=2))
     print_table(report, run_dir, name, tensorboard=False)
 
 

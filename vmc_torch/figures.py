@@ -64,10 +64,14 @@ def error_by_step(report: Dict):
     return fig
 
 
-def save(fig, path) -> None:
-    """Write a figure as PNG and close it."""
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+def save(fig, path, close: bool = True) -> None:
+    """Write a figure as PNG (atomically: checkpoint.atomic_path) and close it (close=True)."""
+    from .checkpoint import atomic_path
+
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    if close:
+        plt.close(fig)
 
 
 def trajectory_3d(points: torch.Tensor, reached: Dict[str, torch.Tensor]):

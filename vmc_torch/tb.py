@@ -60,7 +60,7 @@ class RunLogger:
             out = self.run_dir / "figures"
             out.mkdir(exist_ok=True)
             for tag, fig in figs.items():
-                fig.savefig(out / (tag.replace("/", "_") + ".png"), dpi=110)
+                figures.save(fig, out / (tag.replace("/", "_") + ".png"), close=False)
         if not self.enabled:
             return
         step = learner.n_train
