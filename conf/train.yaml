@@ -16,7 +16,7 @@ steps_per_call: 0  # compiled: training steps per call of one graph, below 8 see
 
 hydra:
   run:
-    dir: outputs/${model.name}/${now:%Y-%m-%d_%H-%M-%S}
+    dir: ${oc.select:resume,outputs/${model.name}/${now:%Y-%m-%d_%H-%M-%S}}  # resume=DIR: that run's directory
   sweep:
     dir: multirun/${model.name}/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.override_dirname}  # e.g. model.explore=0.05,seed=3: one folder per job
@@ -24,4 +24,5 @@ hydra:
     chdir: false
     config:
       override_dirname:
-        exclude_keys: [hydra/launcher, log.progress, log.figures, log.tensorboard, log.every]
+        exclude_keys: [hydra/launcher, log.progress, log.figures, log.tensorboard, log.every, resume,
+                       checkpoint.every_steps, checkpoint.every_minutes]

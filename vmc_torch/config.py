@@ -111,6 +111,14 @@ class LogConf:
 
 
 @dataclass
+class CheckpointConf:
+    """Training-state checkpoints (vmc_torch.resume), besides the one at an interrupt."""
+
+    every_steps: int = 0  # at every multiple of this step (a multiple of log.every; 0: none)
+    every_minutes: float = 5.0  # at the first log point this long after the last (0: none)
+
+
+@dataclass
 class TrainApp:
     """`python -m vmc_torch.train`: train, checkpoint, evaluate on isolated targets."""
 
@@ -129,6 +137,8 @@ class TrainApp:
     compile: str = "auto"  # the training step through torch.compile: true | false | auto (on for runs long enough to repay compiling, README speed)
     workers: int = 0  # CPU: processes that each train a shard of the seeds in one pass; 0 = auto (one per core for > 2 seeds)
     steps_per_call: int = 0  # compiled training steps per call of one graph (fewer than 8 seeds a process); 0 = auto (1; README speed)
+    checkpoint: CheckpointConf = field(default_factory=CheckpointConf)
+    resume: Optional[str] = None  # an interrupted run's directory: continue it there (same overrides)
 
 
 @dataclass
@@ -227,6 +237,7 @@ def validate_train_app(cfg) -> None:
     check_positive("log.every", cfg.log.every)
     check_positive("threads", cfg.threads, minimum=0)  # 0: auto
     check_positive("workers", cfg.workers, minimum=0)  # 0: auto
+    check_checkpoint(cfg.checkpoint, cfg.log.every)
     if cfg.seed < 0:
         raise ConfigError(f"seed must be >= 0, got {cfg.seed}")
     if cfg.plant.kind not in PLANT_KINDS:
@@ -244,6 +255,18 @@ def validate_train_app(cfg) -> None:
     make_options(get_learner(name).Options, model, name)  # range checks, one line
     for c in cfg.eval.criteria:
         check_criterion(c)
+
+
+def check_checkpoint(ck, log_every: int) -> None:
+    """checkpoint.every_steps: >= 0 and a multiple of log.every (a checkpoint at a log point keeps
+    the TensorBoard curve of a resumed run the same); checkpoint.every_minutes: finite, >= 0."""
+    import math
+
+    check_positive("checkpoint.every_steps", ck.every_steps, minimum=0)
+    if ck.every_steps % log_every:
+        raise ConfigError(f"checkpoint.every_steps must be a multiple of log.every ({log_every}), got {ck.every_steps}")
+    if not (math.isfinite(ck.every_minutes) and ck.every_minutes >= 0):
+        raise ConfigError(f"checkpoint.every_minutes must be a finite number >= 0, got {ck.every_minutes}")
 
 
 def eval_compile(value, name: str) -> bool:

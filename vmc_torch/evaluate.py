@@ -15,6 +15,7 @@ if __name__ == "__main__":  # first, before torch: glibc reads its tunables only
 
 import csv
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -100,6 +101,10 @@ def main(cfg) -> None:
     reach = {k: v for k, v in OmegaConf.to_container(cfg.reach).items() if v is not None}
     loaded = pipeline.load(cfg.checkpoint, device, dtype, reach)
     learner, plant, meta = loaded.learner, loaded.plant, loaded.meta
+    n_train = loaded.config["data"]["n_train"]
+    if meta["step"] < n_train:  # an interrupted run's training state (vmc_torch.resume)
+        print(f"note: the network is partly trained: step {meta['step']} of {n_train} "
+              "(the checkpoint of an interrupted run)", file=sys.stderr)
     trained_on = plant
     deploy = {"plant": cfg.deploy}
     if cfg.deploy == "imperfect":  # run where it was not trained: the network keeps its own units
@@ -132,7 +137,8 @@ def main(cfg) -> None:
     else:
         report, extra_results = run_trajectory(cfg, learner, uplant, plant, meta, criteria, run_dir)
     results = {"model": meta["model"], "n_seeds": meta["n_seeds"], "seeds": meta["seeds"],
-               "n_train": meta["step"], "device": str(device), "checkpoint": str(cfg.checkpoint),
+               "n_train": n_train, "trained_steps": meta["step"], "partly_trained": meta["step"] < n_train,
+               "device": str(device), "checkpoint": str(cfg.checkpoint),
                "plant": meta["plant"], "n_test": cfg.n_test if name == "isolated" else None,
                "online": bool(cfg.online), "neighbourhood": bool(cfg.neighbourhood), "reach": reach, "deploy": deploy,
                "eval_seconds": time.perf_counter() - t0, "tasks": {name: report}}

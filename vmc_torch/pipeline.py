@@ -84,7 +84,8 @@ class Trained:
 
 def train(plant: Plant, model: Mapping, seeds: Sequence[int], n_train: int, *, noise_seed: Optional[int] = None,
           workers: int = 0, log_dir: Optional[Path] = None, log_every: int = 500, progress: bool = False,
-          compile="false", sync_check: bool = False, steps_per_call: int = 0) -> Trained:
+          compile="false", sync_check: bool = False, steps_per_call: int = 0,
+          checkpoints=None) -> Trained:
     """Train one network per seed on its own data stream of n_train samples.
 
     model: {name, **options} (see each learner's Options); noise_seed: the sensor-noise stream's
@@ -94,7 +95,9 @@ def train(plant: Plant, model: Mapping, seeds: Sequence[int], n_train: int, *, n
     (vmc_torch.learners.compiled; auto: for runs long enough to repay it; falls back to the eager
     step, with a one-line message, where the platform has no compiler); steps_per_call: compiled
     steps per call of one graph (Learner.fit; 0: the default, learners.compiled.STEPS_PER_CALL);
-    sync_check: on CUDA every training step runs under torch.cuda.set_sync_debug_mode("error")."""
+    sync_check: on CUDA every training step runs under torch.cuda.set_sync_debug_mode("error").
+    checkpoints: a vmc_torch.resume.Checkpoints: each batch of seeds continues from its saved state,
+    saves it as that says and at an interrupt (then raises resume.Interrupted); None: neither."""
     seeds = list(seeds)
     noise_seed = seeds[0] if noise_seed is None else noise_seed
     compile = resolve_compile(compile, plant.device, n_train)
@@ -103,10 +106,10 @@ def train(plant: Plant, model: Mapping, seeds: Sequence[int], n_train: int, *, n
     shards = [seeds] if get_learner(name).model_based else shard_seeds(seeds, workers, plant.device)
     if len(shards) == 1:
         return _train_batch(plant, model, seeds, n_train, noise_seed, log_dir, log_every, progress, compile,
-                            sync_check, steps_per_call)
+                            sync_check, steps_per_call, checkpoints=checkpoints)
     t0 = time.perf_counter()
     _FORKED.update(plant=plant, model=dict(model), n_train=n_train, noise_seed=noise_seed, log_dir=log_dir,
-                   log_every=log_every, compile=compile, steps_per_call=steps_per_call)
+                   log_every=log_every, compile=compile, steps_per_call=steps_per_call, checkpoints=checkpoints)
     try:  # fork: the workers share the plant as it is (nothing is re-imported or pickled)
         with multiprocessing.get_context("fork").Pool(len(shards)) as pool:
             parts = pool.starmap(_train_shard, [(sh, progress and i == 0) for i, sh in enumerate(shards)])
@@ -169,7 +172,7 @@ def _train_shard(seeds, progress):
         compile_in_process()
         setup = time.perf_counter() - t0
     out = _train_batch(a["plant"], a["model"], seeds, a["n_train"], a["noise_seed"], a["log_dir"], a["log_every"],
-                       progress, a["compile"], steps_per_call=a["steps_per_call"])
+                       progress, a["compile"], steps_per_call=a["steps_per_call"], checkpoints=a.get("checkpoints"))
     # the learner's own state, not a snapshot (state_dict clones): the learner ends with this call;
     # the set-up is compile time only where the step compiled (StepRunner's rule: a fallback books none)
     return ({k: v.cpu() for k, v in out.learner.state.items()}, out.learner.robot_moves_per_sample.cpu(),
@@ -177,8 +180,11 @@ def _train_shard(seeds, progress):
 
 
 def _train_batch(plant, model, seeds, n_train, noise_seed, log_dir, log_every, progress, compile=False,
-                 sync_check=False, steps_per_call=0) -> Trained:
-    """Data, then every seed of `seeds` trained in one pass (per-seed TensorBoard scalars)."""
+                 sync_check=False, steps_per_call=0, checkpoints=None) -> Trained:
+    """Data, then every seed of `seeds` trained in one pass (per-seed TensorBoard scalars);
+    with `checkpoints` (vmc_torch.resume.Checkpoints) from the batch's saved state, in fits that
+    end at each checkpoint (Learner.fit's stop), raising resume.Interrupted after the one a
+    signal asked for."""
     from .tb import RunLogger
 
     device = plant.device
@@ -203,28 +209,61 @@ def _train_batch(plant, model, seeds, n_train, noise_seed, log_dir, log_every, p
     t0 = time.perf_counter()
     streams = draw_streams(learner, seeds, n_train)
     on_log = (lambda t, means: logger.train_scalars(t, means, learner)) if logger is not None else None
-    learner.fit(norm.u_to_unit(u), norm.theta_to_unit(theta), uplant, x_train=x, streams=streams,
-                on_log=on_log, log_every=log_every, progress=bar, compile=compile,
-                sync_check=sync_check, steps_per_call=steps_per_call)
+    fit = dict(on_log=on_log, log_every=log_every, progress=bar, compile=compile, sync_check=sync_check,
+               steps_per_call=steps_per_call)
+    if checkpoints is None:
+        learner.fit(norm.u_to_unit(u), norm.theta_to_unit(theta), uplant, x_train=x, streams=streams, **fit)
+        compile_seconds = learner.compile_seconds
+    else:
+        from .resume import Interrupted
+
+        step, moves, seconds = checkpoints.load(seeds, learner, uplant.generator)
+        if bar is not None:
+            bar.update(step)
+        u, theta = norm.u_to_unit(u), norm.theta_to_unit(theta)
+        compile_seconds, stop = 0.0, checkpoints.stopper()
+        while step < n_train:  # one fit per checkpoint interval, each from the step the last ended at
+            learner.fit(u[:, step:], theta[:, step:], uplant, x_train=x[:, step:], t_offset=step,
+                        streams={k: v[:, step:] for k, v in streams.items()}, stop=stop, **fit)
+            step, moves = step + learner.steps_done, moves + learner.robot_moves
+            compile_seconds += learner.compile_seconds
+            if step < n_train or checkpoints.stopping:
+                checkpoints.save(seeds, learner, step, moves, uplant.generator,
+                                 seconds + time.perf_counter() - t0 - compile_seconds)
+                stop = checkpoints.stopper()  # the next interval from now
+            if checkpoints.stopping:
+                if bar is not None:
+                    bar.close()
+                raise Interrupted(checkpoints.flag.value)
+        learner.robot_moves_per_sample = moves / max(n_train, 1)  # as one fit: the sum over every step
+        t0 -= seconds  # the seconds of the runs this one continues
     if device.type == "cuda":
         torch.cuda.synchronize()
-    compile_seconds = learner.compile_seconds
     train_seconds = time.perf_counter() - t0 - compile_seconds
     learner.compact()
     if bar is not None:
         bar.close()
     if logger is not None:
         logger.close()
-    return Trained(learner, plant, data_seconds, train_seconds, compile_seconds, learner.compiled)
+    return Trained(learner, plant, data_seconds, train_seconds, compile_seconds, getattr(learner, "compiled", False))
 
 
 # ------------------------------------------------------------------------------------ checkpoints
-def save(path: Path, learner: Learner, plant: Plant, seeds: Sequence[int], config: Mapping) -> None:
+def checkpoint_meta(model: Mapping, plant: Plant, config: Mapping) -> Dict:
+    """What every checkpoint of a run carries (besides seeds and step): learner, lattice, the plant's
+    fingerprint and the run's config (plain)."""
+    name, options = model_options(model)
+    return {"model": name, "lattice": list(options.get("lattice", [])), "plant": checkpoint.plant_fingerprint(plant),
+            "config": dict(config)}
+
+
+def save(path: Path, learner: Learner, plant: Plant, seeds: Sequence[int], config: Mapping,
+         extra: Optional[Mapping] = None) -> None:
     """A checkpoint: the learner's tensors, with the run's config (plain), seeds and the plant's
-    fingerprint in the metadata."""
+    fingerprint in the metadata (and `extra`, plain values)."""
     meta = {"model": learner.name, "lattice": list(getattr(learner.options, "lattice", [])), "n_seeds": learner.n_seeds,
             "seeds": list(seeds), "step": learner.n_train, "plant": checkpoint.plant_fingerprint(plant),
-            "config": dict(config)}
+            "config": dict(config), **(extra or {})}
     checkpoint.save(path, learner.state_dict(), meta)
 
 
@@ -338,4 +377,4 @@ def track(learner: Learner, uplant: UnitPlant, points: torch.Tensor, criterion, 
 
 
 __all__ = ["make_plant", "model_options", "seed_generators", "make_training_data", "Trained", "train",
-           "shard_seeds", "join_seeds", "save", "Loaded", "load", "evaluate_isolated", "reports", "track"]
+           "shard_seeds", "join_seeds", "checkpoint_meta", "save", "Loaded", "load", "evaluate_isolated", "reports", "track"]
