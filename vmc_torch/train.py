@@ -122,6 +122,10 @@ def train_and_evaluate(cfg, device, dtype, run_dir: Path, guard: resume.SignalGu
         learner.robot_moves_per_sample = torch.tensor(training.pop("robot_moves_per_sample"), dtype=learner.dtype)
         run = pipeline.Trained(learner, plant, **training)
     else:
+        states = resume.saved_states(checkpoints.directory)
+        if states:  # what the user (or a requeued job's log) should see
+            at = ", ".join(str(s["step"]) for s in states)
+            print(f"continuing from step {at} of {cfg.data.n_train} ({checkpoints.directory})", file=sys.stderr)
         with guard.training():
             run = pipeline.train(plant, model, seeds, cfg.data.n_train, noise_seed=cfg.seed, workers=cfg.workers,
                                  log_dir=run_dir if cfg.log.tensorboard else None, log_every=cfg.log.every,
