@@ -59,6 +59,22 @@ def plot(rows, path: Path) -> None:
     fig.savefig(path, dpi=120)
 
 
+def header() -> str:
+    """The page's opening: the command, the machine and the date."""
+    import datetime
+    import os
+    import platform
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        cpu = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return ("# One fine step against the amount of data\n\n```bash\nbash scripts/learning_curve.sh\n```\n\n"
+            f"Machine: {cpu}, {os.cpu_count()} cores. Date: {datetime.date.today().isoformat()}. One fine step "
+            "(Table III's measure), 2 seeds, 5,000 test targets.\n\n![learning curve](learning_curve.png)\n\n")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("out", type=Path)
@@ -70,8 +86,7 @@ def main() -> None:
     print(text)
     if args.md:
         args.md.parent.mkdir(parents=True, exist_ok=True)
-        args.md.write_text("One fine step (Table III's measure), 2 seeds, 5,000 test targets "
-                           "(`bash scripts/learning_curve.sh`).\n\n" + text)
+        args.md.write_text(header() + text)
     if args.png:
         plot(rows, args.png)
 
