@@ -49,10 +49,11 @@ from .errors import ConfigError
 from .linalg import mat_vec
 from .learners.base import ReachResult, secant_gain
 from .learners.reach import free_step, position_pinv, probe_jacobian, step_into_limits
-from .metrics import concat_targets, criterion_report, reach_errors
+from .metrics import concat_targets, criterion_report, reach_errors, summarise
 
 MODES = ("track", "reach")
 JACOBIANS = ("path", "network", "probe")
+STARTS = ("predict", "chain", "criterion")
 
 
 @dataclass
@@ -63,19 +64,28 @@ class TrackOptions:
     far_px: float = 5.0  # track: a target farther than this from the arm (px, 4-D) takes a coarse move
     pull: float = 0.5  # track: gain of the null-space pull towards the branch's coarse output
     pull_max_rad: float = 0.02  # track: the largest joint change one pull may make (rad)
-    jacobian: str = "path"  # track: path (carried along the path, Broyden) | network (branch's A at every point)
+    jacobian: str = "path"  # track: path (carried along the path, Broyden) | network (the arm's sub-cluster's A at every point) | probe (measured at every point)
     reference: str = "start"  # track: the pull's target: start (the first point's configuration) | network (the branch's answer)
     follow_rate: float = 0.0  # track, reference=start: per point, the potential's centre moves this fraction towards the branch's answer
-    follow: str = "chain"  # track: the branch goes from answer to answer (chain) | from the arm's configuration (arm)
-    branch_radius: float = 2.0  # track: the arm is in a branch while its coarse output is within this x K of it
+    branch_radius: float = 2.0  # track, start=predict: a predicted path that gets farther than this x K from every answer of a winner has left the network's branch
     margin: float = 0.1  # track: the pull's target is kept this far (normalised) inside the joint limits
     start_fine_steps: int = 5  # track: fine moves that bring the arm onto the path at its first point
     probe_every: int = 4  # track: measure J by joint probes every this many points too (0: never; 6 moves each)
     probe_start: bool = True  # track: measure J once at the first point (6 small joint moves) instead of the network's A
     step_max_rad: float = 0.1  # track: the largest joint change one tracking move may make (rad)
-    start_room: float = 0.2  # track: the first point's answer is kept this far (normalised) from every joint limit
-    rehearse: bool = False  # track: choose the start branch among those the network can follow along the path
-    rehearse_jump: float = 1.0  # track: a start branch is viable when its rehearsed chain never jumps more (normalised)
+    start: str = "predict"  # track: the start branch: predict (among candidates whose predicted joint path stays clear, see predict_paths) | chain (whose chain of nearest answers never jumps) | criterion (the criterion alone)
+    start_room_min: float = 0.05  # track, start=predict: a predicted path must keep this far (normalised) from every joint limit
+    start_cond_ratio: float = 1.5  # track, start=predict: ... and its worst condition number within this factor of the best candidate's
+    rehearse_jump: float = 1.0  # track, start=chain: a start branch is viable when its chain never jumps more (normalised)
+    recover_steps: int = 3  # track: a missed point (farther than far_px) is servoed back to in the same branch: J probed, then up to this many trust-region moves
+    branch_change: bool = False  # track: a point still missed after that may take a fresh coarse move into the criterion's branch (counted: coarse_moves_per_point)
+    noise_px: float = -1.0  # track: the sensor's error per image coordinate (px; -1: the plant's own noise, with whole-pixel rounding's 1/12 px^2)
+    filter_gain: float = 0.3  # track, noisy sensor: where the arm is seen = the estimate moved by J dtheta, plus this share of each look's innovation
+    noisy_probe_step: float = 0.04  # track, noisy sensor: probes move each joint this far both ways (normalised; 2n moves), large against the noise
+    noisy_probe_blend: float = 0.5  # track, noisy sensor: J moves this share of the way to each probe's measurement
+    secant_snr: float = 10.0  # track, noisy sensor: Broyden learns from displacements at least this many look errors long (px, 4-D)
+    reject_snr: float = 2.0  # track, noisy sensor: ... and only where the secant's innovation exceeds this many of the displacement's errors
+    noisy_secant_rate: float = 0.5  # track, noisy sensor: ... at this rate
     secant_min: float = 1e-3  # track: moves much shorter than this (normalised) hardly change J (soft gate)
     neighbourhood: bool = True  # reach: Eqs. (32)-(33) (learner.query_neighbourhood)
     sigma: float = 1.0  # reach: h_gamma spread of Eq. (33), lattice units
@@ -85,15 +95,26 @@ class TrackOptions:
             raise ConfigError(f"tracking.mode {self.mode!r} not supported. Available: {', '.join(MODES)}")
         if self.reference not in ("start", "network"):
             raise ConfigError(f"tracking.reference {self.reference!r} not supported. Available: start, network")
-        if self.follow not in ("chain", "arm"):
-            raise ConfigError(f"tracking.follow {self.follow!r} not supported. Available: chain, arm")
+        if self.start not in STARTS:
+            raise ConfigError(f"tracking.start {self.start!r} not supported. Available: {', '.join(STARTS)}")
+        if self.recover_steps < 0:
+            raise ConfigError(f"tracking.recover_steps must be >= 0, got {self.recover_steps}")
+        if not math.isfinite(self.noise_px):
+            raise ConfigError(f"tracking.noise_px must be a finite number (< 0: the plant's own), got {self.noise_px}")
+        for name in ("filter_gain", "noisy_probe_blend", "noisy_secant_rate"):
+            v = getattr(self, name)
+            if not 0 < v <= 1:
+                raise ConfigError(f"tracking.{name} must be in (0, 1], got {v}")
+        if not 0 < self.noisy_probe_step <= 0.5:
+            raise ConfigError(f"tracking.noisy_probe_step must be in (0, 0.5], got {self.noisy_probe_step}")
         if self.jacobian not in JACOBIANS:
             raise ConfigError(f"tracking.jacobian {self.jacobian!r} not supported. Available: {', '.join(JACOBIANS)}")
         if self.probe_every < 0:
             raise ConfigError(f"tracking.probe_every must be >= 0, got {self.probe_every}")
         if self.start_fine_steps < 0:
             raise ConfigError(f"tracking.start_fine_steps must be >= 0, got {self.start_fine_steps}")
-        for name in ("far_px", "pull", "pull_max_rad", "sigma", "margin", "start_room", "follow_rate", "branch_radius", "rehearse_jump", "step_max_rad", "secant_min"):
+        for name in ("far_px", "pull", "pull_max_rad", "sigma", "margin", "follow_rate", "branch_radius", "rehearse_jump",
+                     "step_max_rad", "secant_min", "start_room_min", "start_cond_ratio", "secant_snr", "reject_snr"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0) or (name == "sigma" and v == 0):
                 raise ConfigError(f"tracking.{name} must be a finite number {'> 0' if name == 'sigma' else '>= 0'}, got {v}")
@@ -181,7 +202,11 @@ def track_path(learner, uplant, u_px: torch.Tensor, x_target: Optional[torch.Ten
     """Follow the targets u_px [P, 4] px (seen positions of x_target [P, 3] m, or None) in order
     with every seed of `learner` and every criterion at once, from the zero configuration.
     -> {criterion: (reach_errors dict of [k+1, S, P] tensors, theta [S, P, 6] rad, extra)}
-    where extra = {"coarse": [S, P] bool (a coarse move was taken)}."""
+    where extra = {"coarse": [S, P] bool (a coarse move was taken), "branch_distance" [S, P]} and,
+    mode=track, "recovered" [S, P] bool (a missed point servoed back to), "pixel_true" [S, P] px
+    (noise-free: the plant's image of where the arm is vs the target) and "start" {candidate,
+    reason (START_REASONS), n_candidates, n_viable, first_choice: [S]; room, cond: [S] of the
+    taken candidate's predicted path} (start=predict)."""
     opt = options or TrackOptions()
     opt.check()
     if fine_steps < 0:
@@ -199,17 +224,18 @@ def track_path(learner, uplant, u_px: torch.Tensor, x_target: Optional[torch.Ten
     theta = norm.theta_to_unit(torch.zeros(B, 1, plant.n_joints, device=dev, dtype=dt))
     if opt.mode == "reach":
         parts, coarse = _reach_loop(net, uplant, u_all, u_px, x_ref, crit, theta, fine_steps, online, opt, u_half)
-        branch_d = torch.zeros(coarse.shape, device=dev, dtype=dt)
+        extra = {"coarse": coarse, "branch_distance": torch.zeros(coarse.shape, device=dev, dtype=dt)}
     else:
-        parts, coarse, branch_d = _track_loop(net, uplant, u_all, u_px, x_ref, crit, theta, fine_steps, online, opt, u_half,
-                                              closed)
+        parts, extra = _track_loop(net, learner, uplant, u_all, u_px, x_ref, crit, theta, fine_steps, online, opt, u_half,
+                                   closed)
     errors = concat_targets(parts)
     out = {}
     for c_i, c in enumerate(criteria):
         rows = slice(c_i * S, (c_i + 1) * S)
         e = {k: (v[:, rows] if v.dim() >= 3 and k not in ("theta_final", "robot_moves") else v[rows]) for k, v in errors.items()}
         theta_rad = norm.theta_from_unit(e["theta_final"])
-        out[criterion_name(c)] = (e, theta_rad, {"coarse": coarse[rows], "branch_distance": branch_d[rows]})
+        ex = {k: ({kk: vv[rows] for kk, vv in v.items()} if isinstance(v, dict) else v[rows]) for k, v in extra.items()}
+        out[criterion_name(c)] = (e, theta_rad, ex)
     return out
 
 
@@ -291,120 +317,318 @@ def start_branch(worst: torch.Tensor, closes: torch.Tensor, mask: torch.Tensor, 
     return torch.where(any_(good), good, torch.where(any_(best_close), best_close, best))
 
 
-def _settle(uplant, theta, v, x, theta0, u, steps: int, probe_step: float, margin: float, soft: float, J0):
-    """The first point: the coarse move to theta0 [B, 1, 6], then (probe_step > 0) the image
-    Jacobian measured there by one small move of each joint, then `steps` Newton moves with it,
-    refined by Broyden. -> (ReachResult with steps + 1 entries, J [B, 1, 4, 6])."""
-    cmd, outside = uplant.command(theta0)
+def sensor_sigma_px(plant, noise_px: float) -> float:
+    """The error of one look, px per image coordinate: noise_px, or (noise_px < 0) the plant's own
+    centroid noise with whole-pixel rounding (a uniform error of 1/12 px^2) added."""
+    if noise_px >= 0:
+        return float(noise_px)
+    noise = getattr(plant, "noise", None)
+    std = float(getattr(noise, "std_px", 0.0) or 0.0)
+    return math.sqrt(std ** 2 + (1 / 12 if getattr(noise, "round_px", False) else 0.0))
+
+
+PREDICT_NEAR, PREDICT_GAIN = 0.3, 0.2  # predict_paths: an answer this near (normalised) corrects the prediction at this gain
+START_REASONS = ("the criterion's choice: its predicted path stays clear",
+                 "the criterion's choice would reach a joint limit",
+                 "the criterion's choice would near a singular configuration",
+                 "the criterion's choice leaves the network's answers",
+                 "no candidate's predicted path is clear: the best conditioned one")
+
+
+@torch.no_grad()
+def predict_paths(learner, u_all: torch.Tensor, start: torch.Tensor, closed: bool, opt: "TrackOptions",
+                  pull_max: torch.Tensor, step_max: torch.Tensor, trace: Optional[list] = None):
+    """The joint path each start candidate would follow, predicted by the learnt model alone (no
+    robot move): the tracking move of `_track_loop` from each coarse output start [S, C, 6] of the
+    first target, where the arm's image is what the network's nearest answer theta^k(u_p) and its
+    Jacobian say, v(theta) ~ u_p + pinv(A^k) (theta - theta^k(u_p)) (Eq. (23) read forwards).
+    -> (room [S, C]: the least distance to a joint limit along the path (normalised); cond [S, C]:
+    the worst condition number sigma_1 / sigma_3 of the predicted image Jacobian; lost [S, C]: the
+    path left every answer of a winner by more than branch_radius x K)."""
+    S, C, n = start.shape
+    eye = torch.eye(n, device=start.device, dtype=start.dtype)
+    K = float(getattr(learner, "K", 1.0))
+    cur = start
+    home = start.clamp(-1 + opt.margin, 1 - opt.margin)
+    room = (1 - cur.abs()).amin(-1)
+    cond = torch.zeros_like(room)
+    lost = torch.zeros_like(room, dtype=torch.bool)
+    order = list(range(1, u_all.shape[0])) + ([0] if closed else [])
+    for prev, p in zip([0] + order[:-1], order):
+        th, A, mask, _ = branch_candidates(learner, u_all[p].expand(S, 1, -1))
+        d = torch.cdist(cur, th[:, 0]).masked_fill(~mask[:, 0].unsqueeze(1), float("inf"))  # [S, C, Cw]
+        d_min, k = d.min(dim=-1)
+        ans = torch.gather(th[:, 0], 1, k.unsqueeze(-1).expand(S, C, n))  # [S, C, 6]
+        Ak = torch.gather(A[:, 0], 1, k[..., None, None].expand(S, C, n, A.shape[-1]))  # [S, C, 6, 4]
+        J = position_pinv(Ak)  # [S, C, 4, 6]: du/dtheta
+        # the path's own step, and a share of the way onto the answer where one is near (the
+        # answer's linearisation holds there): the prediction does not drift off the path
+        near = (d_min < PREDICT_NEAR).unsqueeze(-1)
+        du = u_all[p] - u_all[prev] + PREDICT_GAIN * near * mat_vec(J, ans - cur)
+        step, _, _ = _newton_step(J, cur, du, opt.margin)
+        N = eye - position_pinv(J) @ J
+        pull = _capped(opt.pull * mat_vec(N, home - cur), pull_max)
+        back = mat_vec(N, cur.clamp(-1 + opt.margin, 1 - opt.margin) - cur)
+        cur = cur + _limited(cur, _capped(step + pull + back, step_max))
+        if trace is not None:  # (the predicted configurations [S, C, 6], point by point)
+            trace.append(cur)
+        room = torch.minimum(room, (1 - cur.abs()).amin(-1))
+        sv = torch.linalg.svdvals(J)
+        cond = torch.maximum(cond, sv[..., 0] / sv[..., 2].clamp_min(1e-12))
+        lost = lost | (d_min > opt.branch_radius * K)
+    return room, cond, lost
+
+
+def start_choice(c: Candidates, crit, room, cond, lost, opt: "TrackOptions"):
+    """The start branch [B, 1] among the candidates c (mask [B, 1, C]) whose predicted path keeps
+    `start_room_min` from every limit, stays within `start_cond_ratio` x the best worst-condition
+    number and never leaves the network's answers; none such: the best conditioned one. The
+    criterion chooses among those. -> (beta [B, 1], reason [B, 1] (START_REASONS index), viable
+    [B, 1, C])."""
+    mask = c.mask
+    inf = torch.full_like(cond, float("inf"))
+    best_cond = torch.where(mask, cond, inf).amin(-1, keepdim=True)
+    limit_ok = room >= opt.start_room_min
+    cond_ok = cond <= opt.start_cond_ratio * best_cond
+    viable = mask & limit_ok & cond_ok & ~lost
+    # none clear: the best conditioned path that stays among the answers (the condition number
+    # predicts a path the arm can follow better than the room does: results/tracking_tables.md)
+    kept = torch.where((mask & ~lost).any(-1, keepdim=True), mask & ~lost, mask)
+    best_kept = kept & (cond <= torch.where(kept, cond, inf).amin(-1, keepdim=True))
+    some = viable.any(-1, keepdim=True)
+    allowed = torch.where(some, viable, best_kept)
+    first = choose(c, crit)  # the criterion alone
+    beta = choose(Candidates(c.theta_centre, c.theta0, c.A, allowed, c.cond, c.theta_current), crit)
+    pick = lambda m: torch.gather(m, -1, first.unsqueeze(-1)).squeeze(-1)
+    reason = torch.where(pick(viable), 0, torch.where(~pick(limit_ok), 1, torch.where(~pick(cond_ok), 2, 3)))
+    reason = torch.where(some.squeeze(-1), reason, 4)
+    return beta, reason, viable
+
+
+def _look(uplant, cmd, J, theta, v_hat, gain: float):
+    """Move to cmd and look: -> (v seen [.., 4], x [.., 3] m, the estimate of where the arm is
+    seen). Exact sensor (gain 1): the look itself. Noisy: the estimate moves with the commanded
+    joints by J (cmd - theta), then takes `gain` of the look's innovation (a fixed-gain filter:
+    the arm goes where it is commanded, the sensor errs)."""
     v, x = uplant.observe(cmd)
-    theta = cmd
-    moves = torch.ones(theta.shape[:-1], device=theta.device, dtype=theta.dtype)
-    J = J0
-    if probe_step > 0:
-        J = probe_jacobian(uplant, theta, v, probe_step)
-        moves = moves + theta.shape[-1]
-    thetas, vs, xs, outs = [theta], [v], [x], [outside]
-    for _ in range(steps):
-        step, _, _ = _newton_step(J, theta, u - v, margin)
-        cmd, outside = uplant.command(theta + _limited(theta, step))
-        v_new, x_new = uplant.observe(cmd)
-        J = broyden_forward(J, cmd - theta, v_new - v, soft)
-        theta, v, x = cmd, v_new, x_new
-        thetas.append(theta), vs.append(v), xs.append(x), outs.append(outside)
-        moves = moves + 1
-    return ReachResult(torch.stack(thetas), torch.stack(vs), torch.stack(xs), torch.stack(outs), moves), J
+    if gain >= 1:
+        return v, x, v
+    pred = v_hat + mat_vec(J, cmd - theta)
+    return v, x, pred + gain * (v - pred)
 
 
-def _track_loop(net, uplant, u_all, u_px, x_ref, crit, theta, fine_steps, online, opt, u_half, closed=False):
+class _Secant:
+    """Broyden's update of the path's J [B, 1, 4, 6]. Exact sensor: from every move (soft gate
+    `secant_min`, as Broyden always did). Noisy: from the displacement since an anchor once it is
+    `base_px` long (px, 4-D), and only where its innovation ||dv - J dtheta|| exceeds `reject_px`
+    (smaller ones are the sensor's error, not J's), at `rate`; the anchor then moves on."""
+
+    def __init__(self, noisy: bool, soft: float, base_px: float, reject_px: float, rate: float, u_half):
+        self.noisy, self.soft, self.base, self.reject, self.rate, self.u_half = noisy, soft, base_px, reject_px, rate, u_half
+        self.theta = self.v = None
+
+    def reset(self, theta, v, where=None):
+        if self.theta is None or where is None:
+            self.theta, self.v = theta, v
+        else:
+            self.theta, self.v = torch.where(where, theta, self.theta), torch.where(where, v, self.v)
+
+    def __call__(self, J, theta_old, v_old, theta, v):
+        if not self.noisy:
+            return broyden_forward(J, theta - theta_old, v - v_old, self.soft)
+        dth, dv = theta - self.theta, v - self.v
+        long = ((mat_vec(J, dth)) * self.u_half).norm(dim=-1, keepdim=True) >= self.base  # [B, 1, 1]
+        innov = ((dv - mat_vec(J, dth)) * self.u_half).norm(dim=-1, keepdim=True)
+        use = (long & (innov > self.reject)).unsqueeze(-1)
+        J_new = J + self.rate * (broyden_forward(J, dth, dv) - J)
+        self.reset(theta, v, long)
+        return torch.where(use, J_new, J)
+
+
+def _track_loop(net, learner, uplant, u_all, u_px, x_ref, crit, theta, fine_steps, online, opt, u_half, closed=False):
     norm = uplant.norm
     B, n = theta.shape[0], theta.shape[-1]
+    S = learner.n_seeds
     dev, dt = theta.device, theta.dtype
     eye = torch.eye(n, device=dev, dtype=dt)
     pull_max = (opt.pull_max_rad / norm.theta_half.to(device=dev, dtype=dt))  # [6] unit
     step_max = (opt.step_max_rad / norm.theta_half.to(device=dev, dtype=dt))  # [6] unit
     eta_a = float(net.schedules.pairs["eta_a"][1]) if online else 0.0
     K = float(getattr(net, "K", 1.0))
+    sigma = sensor_sigma_px(uplant.plant, opt.noise_px)  # px per coordinate
+    noisy = sigma > 0
+    noise4 = 2 * sigma  # px: the mean 4-D norm of one look's error (~ 2 sigma)
+    gain = opt.filter_gain if noisy else 1.0
+    probe_step = opt.noisy_probe_step if noisy else getattr(net, "probe_step", 0.01)
+    probe_blend = opt.noisy_probe_blend if noisy else 1.0
+    u_half_d = u_half.to(device=dev, dtype=dt)
+    secant = _Secant(noisy, opt.secant_min, opt.secant_snr * noise4, opt.reject_snr * math.sqrt(2) * noise4,
+                     opt.noisy_secant_rate, u_half_d)
+    probe = lambda th, vh: probe_jacobian(uplant, th, vh, probe_step, central=noisy)
+    probe_moves = 2 * n if noisy else n
     v, x = uplant.observe(theta)
-    J = torch.zeros(B, 1, 4, n, device=dev, dtype=dt)
-    parts, coarse, branch_d = [], [], []
+    parts, coarse, branch_d, recover, px_true = [], [], [], [], []
+    start_info = {}
     for p in range(u_all.shape[0]):
         u = u_all[p].expand(B, 1, -1)
-        th_crit, A_crit = net.query(u, crit, theta)  # the criterion's coarse output (sc: all its filters)
-        th_br, A_br, mask, mu = branch_candidates(net, u)
-        # the branch: from the last point's answer (the chain, opt.follow="chain") or from the
-        # arm's configuration ("arm") to the nearest answer of this target's winner
-        d = (th_br - (chain if opt.follow == "chain" and p > 0 else theta).unsqueeze(-2)).norm(dim=-1)
-        d_min, j = d.masked_fill(~mask, float("inf")).min(dim=-1)  # [B, 1]
-        ref = _pick(th_br, j)
-        same = ((ref - theta).norm(dim=-1) < opt.branch_radius * K).unsqueeze(-1) | (opt.follow == "chain")
-        if p == 0:  # onto the path, in a branch the network can follow along the whole path
+        if p == 0:  # onto the path, in a branch the learnt model predicts can follow the whole path
             th_all, A_all, mask, _ = branch_candidates(net, u)
-            # answers within `start_room` of a joint limit are left out (where another is further in):
-            # a branch that starts at a limit has the least room to follow the path
-            roomy = mask & ((1 - th_all.abs()).amin(dim=-1) >= opt.start_room)
-            viable = torch.where(roomy.any(-1, keepdim=True), roomy, mask)
-            if opt.rehearse:
-                worst, closes = rehearse(net, u_all, th_all[:, 0], mask[:, 0], closed)  # [B, C]
-                viable = start_branch(worst, closes, viable[:, 0], opt.rehearse_jump).unsqueeze(1)
-            cond = condition_number(A_all)
-            # the criterion judges the answers for this target (coarse outputs), not the centres
-            beta = choose(Candidates(th_all, th_all, A_all, viable, cond, theta), crit)  # [B, 1]
-            result, J = _settle(uplant, theta, v, x, _pick(th_all, beta), u, max(opt.start_fine_steps, fine_steps),
-                                getattr(net, "probe_step", 0.01) if opt.probe_start else 0.0, opt.margin, opt.secant_min,
-                                position_pinv(_pick(A_all, beta)))
-            result = ReachResult(*(t[-(fine_steps + 1):] for t in (result.theta, result.v, result.x, result.outside)),
-                                 result.robot_moves)
+            cond_now = condition_number(A_all)
+            c = Candidates(th_all, th_all, A_all, mask, cond_now, theta)  # the criterion judges these answers
+            if opt.start == "predict":
+                th_s, _, mask_s, _ = branch_candidates(learner, u_all[0].expand(S, 1, -1))
+                room, cond_p, lost = predict_paths(learner, u_all, th_s[:, 0], closed, opt, pull_max, step_max)
+                rep = lambda t: t.unsqueeze(1).repeat(B // S, 1, 1)  # [S, C] -> [B, 1, C] criterion-major
+                beta, reason, viable = start_choice(c, crit, rep(room), rep(cond_p), rep(lost), opt)
+                start_info = {"candidate": beta[:, 0], "reason": reason[:, 0], "n_candidates": mask.sum(-1)[:, 0],
+                              "n_viable": viable.sum(-1)[:, 0], "first_choice": choose(c, crit)[:, 0],
+                              "room": _pick(rep(room).unsqueeze(-1), beta)[:, 0, 0],
+                              "cond": _pick(rep(cond_p).unsqueeze(-1), beta)[:, 0, 0]}
+            else:
+                viable = mask
+                if opt.start == "chain":
+                    worst, closes = rehearse(net, u_all, th_all[:, 0], mask[:, 0], closed)  # [B, C]
+                    viable = start_branch(worst, closes, mask[:, 0], opt.rehearse_jump).unsqueeze(1)
+                beta = choose(Candidates(th_all, th_all, A_all, viable, cond_now, theta), crit)  # [B, 1]
+            theta0 = _pick(th_all, beta)
+            cmd, outside = uplant.command(theta0)
+            v, x = uplant.observe(cmd)
+            theta, v_hat = cmd, v
+            J = probe(theta, v) if opt.probe_start else position_pinv(_pick(A_all, beta))
+            moves0 = 1 + (probe_moves if opt.probe_start else 0)
+            thetas, vs, xs, outs = [theta], [v], [x], [outside]
+            secant.reset(theta, v)
+            for _ in range(max(opt.start_fine_steps, fine_steps)):
+                step, _, _ = _newton_step(J, theta, u - v_hat, opt.margin)
+                cmd, outside = uplant.command(theta + _limited(theta, step))
+                v_new, x_new, vh_new = _look(uplant, cmd, J, theta, v_hat, gain)
+                J = secant(J, theta, v, cmd, v_new)
+                theta, v, x, v_hat = cmd, v_new, x_new, vh_new
+                thetas.append(theta), vs.append(v), xs.append(x), outs.append(outside)
+                moves0 += 1
+            keep = fine_steps + 1
+            result = ReachResult(torch.stack(thetas[-keep:]), torch.stack(vs[-keep:]), torch.stack(xs[-keep:]),
+                                 torch.stack(outs[-keep:]), torch.full((B, 1), float(moves0), device=dev, dtype=dt))
             parts.append(reach_errors(result, x_ref[:1], u_px[:1], u_half))
             coarse.append(torch.ones(B, 1, dtype=torch.bool, device=dev))
+            recover.append(torch.zeros(B, 1, dtype=torch.bool, device=dev))
             branch_d.append(torch.zeros(B, 1, device=dev, dtype=dt))
-            theta, v, x = result.theta[-1], result.v[-1], result.x[-1]
-            chain = _pick(th_all, beta)
+            px_true.append(_true_px(uplant, x, u_px[:1]))
             home = theta
             continue
-        far = ((u - v) * u_half).norm(dim=-1) > opt.far_px
-        f4 = far[..., None, None]
-        if opt.jacobian == "network":
-            J = torch.where(f4, J, position_pinv(_pick(A_br, j)))
+        moves = torch.zeros(B, 1, device=dev, dtype=dt)
+        miss = ((u - v_hat) * u_half).norm(dim=-1) > opt.far_px  # [B, 1]: the arm is off the path
         reprobe = opt.jacobian == "probe" or (opt.probe_every > 0 and p % opt.probe_every == 0)
-        if reprobe:  # J measured where the arm is: one small move of each joint (n extra moves)
-            J = probe_jacobian(uplant, theta, v, getattr(net, "probe_step", 0.01))
-        J = torch.where(f4, position_pinv(A_crit), J)
-        step, A, Jw = _newton_step(J, theta, u - v, opt.margin)  # [B, 1, 6], [B, 1, 6, 4]
+        if opt.jacobian == "network":  # the network's A of the sub-cluster the arm is in
+            mu, j = _branch_slot(net, u, theta)
+            J = position_pinv(_pick(branch_candidates(net, u)[1], j))
+        if reprobe:  # J measured where the arm is: one small move of each joint (n extra moves; 2n noisy)
+            J = J + probe_blend * (probe(theta, v_hat) - J)
+            moves = moves + probe_moves
+        if bool(miss.any()):  # servo back in the same branch (one host sync a point: a controller's decision)
+            theta, v, x, v_hat, J, m, miss = _recover(uplant, theta, v, x, v_hat, J, u, miss, opt, step_max, gain,
+                                                       secant, probe, probe_moves, u_half)
+            moves = moves + m
+        jump = miss & opt.branch_change  # still off after the servo, and allowed: a fresh coarse move
+        th_crit, A_crit = net.query(u, crit, theta) if opt.branch_change else (theta, None)
+        step, A, Jw = _newton_step(J, theta, u - v_hat, opt.margin)  # [B, 1, 6], [B, 1, 6, 4]
         N = eye - position_pinv(J) @ J  # J's null space: self-motion
-        # the pull's target: the branch's coarse output (none where the arm has left every branch
-        # of the winner), kept `margin` inside the limits; and, uncapped by pull_max, the way
-        # back inside the margin for a joint outside it (limit avoidance in the null space)
-        if opt.reference == "start":  # a potential: the configuration the path started in, drifting
-            home = home + opt.follow_rate * (ref - home)  # towards the branch's answers at follow_rate
+        # the pull's target: the configuration the path started in (reference=start, a fixed
+        # potential: the configuration is a function of the position and closed paths close) or
+        # the branch's coarse output (reference=network), kept `margin` inside the limits; and,
+        # uncapped by pull_max, the way back inside the margin for a joint outside it
+        if opt.reference == "start":
+            if opt.follow_rate > 0:
+                ref = _branch_answer(net, u, theta)
+                home = home + opt.follow_rate * (ref - home)
             ref = home
+        else:
+            ref = _branch_answer(net, u, theta)
         ref = ref.clamp(-1 + opt.margin, 1 - opt.margin)
-        pull = _capped(opt.pull * same * mat_vec(N, ref - theta), pull_max)
+        pull = _capped(opt.pull * mat_vec(N, ref - theta), pull_max)
         back = mat_vec(N, theta.clamp(-1 + opt.margin, 1 - opt.margin) - theta)
         step = _limited(theta, _capped(step + pull + back, step_max))
-        target = torch.where(far.unsqueeze(-1), th_crit, theta + step)
-        chain = torch.where(far.unsqueeze(-1), th_crit, ref)  # a coarse move starts the chain anew
-        home = torch.where(far.unsqueeze(-1), th_crit, home)
+        target = torch.where(jump.unsqueeze(-1), th_crit, theta + step)
+        if opt.branch_change:
+            home = torch.where(jump.unsqueeze(-1), th_crit, home)
         cmd, outside = uplant.command(target)
-        v_new, x_new = uplant.observe(cmd)
-        J = torch.where(f4, J, broyden_forward(J, cmd - theta, v_new - v, opt.secant_min))
-        theta, v, x = cmd, v_new, x_new
+        v_new, x_new, vh_new = _look(uplant, cmd, J, theta, v_hat, gain)
+        if opt.branch_change:
+            vh_new = torch.where(jump.unsqueeze(-1), v_new, vh_new)
+        J_new = secant(J, theta, v, cmd, v_new)
+        J = torch.where(jump[..., None, None], position_pinv(A_crit), J_new) if opt.branch_change else J_new
+        theta, v, x, v_hat = cmd, v_new, x_new, vh_new
         thetas, vs, xs, outs = [theta], [v], [x], [outside]
         for k in range(fine_steps):
-            step, _, _ = _newton_step(J, theta, u - v, opt.margin)
+            step, _, _ = _newton_step(J, theta, u - v_hat, opt.margin)
             cmd, outside = uplant.command(theta + _limited(theta, _capped(step, step_max)))
-            v_new, x_new = uplant.observe(cmd)
+            v_new, x_new, vh_new = _look(uplant, cmd, J, theta, v_hat, gain)
             dtheta, dv = cmd - theta, v_new - v
-            J = broyden_forward(J, dtheta, dv, opt.secant_min)
+            J = secant(J, theta, v, cmd, v_new)
             if online and k == 0:  # Eq. (26) on the sub-cluster the arm is in, as the paper learns online
-                online_update(net, mu, j, dtheta, dv, eta_a)
-            theta, v, x = cmd, v_new, x_new
+                mu, j = _branch_slot(net, u, theta)
+                online_update(net, mu, j, dtheta, dv, eta_a if not noisy else eta_a * _snr_gate(dv, u_half, noise4))
+            theta, v, x, v_hat = cmd, v_new, x_new, vh_new
             thetas.append(theta), vs.append(v), xs.append(x), outs.append(outside)
-        moves = torch.full((B, 1), 1.0 + fine_steps + (n if reprobe else 0), device=dev, dtype=dt)
+        moves = moves + 1.0 + fine_steps
         result = ReachResult(torch.stack(thetas), torch.stack(vs), torch.stack(xs), torch.stack(outs), moves)
         parts.append(reach_errors(result, x_ref[p:p + 1], u_px[p:p + 1], u_half))
-        coarse.append(far)
+        coarse.append(jump)
+        recover.append(miss | (moves > 1.0 + fine_steps + (probe_moves if reprobe else 0)))
         branch_d.append(mat_vec(N, ref - theta).norm(dim=-1))
-    return parts, torch.cat(coarse, dim=1), torch.cat(branch_d, dim=1)
+        px_true.append(_true_px(uplant, x, u_px[p:p + 1]))
+    extra = {"coarse": torch.cat(coarse, dim=1), "branch_distance": torch.cat(branch_d, dim=1),
+             "recovered": torch.cat(recover, dim=1), "pixel_true": torch.cat(px_true, dim=1), "start": start_info}
+    return parts, extra
+
+
+def _true_px(uplant, x, u_px):
+    """Where the arm really is in the plant's images against the target, noise-free: [B, 1] px."""
+    return (uplant.plant.project(x) - u_px).norm(dim=-1)
+
+
+def _snr_gate(dv, u_half, noise4: float):
+    """Online learning on a noisy sensor: a fine move's weight ||dv||^2 / (||dv||^2 + (10 noise)^2)
+    (a move the sensor's error dominates teaches A mostly noise): [B, 1]."""
+    d2 = (dv * u_half).norm(dim=-1).square()
+    return d2 / (d2 + (10 * noise4) ** 2)
+
+
+def _branch_answer(net, u, theta):
+    """The winner's coarse output nearest the arm's configuration theta [B, 1, 6] (its branch)."""
+    th_br, _, mask, _ = branch_candidates(net, u)
+    d = (th_br - theta.unsqueeze(-2)).norm(dim=-1).masked_fill(~mask, float("inf"))
+    return _pick(th_br, d.argmin(dim=-1))
+
+
+def _branch_slot(net, u, theta):
+    """(winner mu [B, 1], its sub-cluster j [B, 1] nearest theta): the one the arm is in."""
+    th_br, _, mask, mu = branch_candidates(net, u)
+    d = (th_br - theta.unsqueeze(-2)).norm(dim=-1).masked_fill(~mask, float("inf"))
+    return mu, d.argmin(dim=-1)
+
+
+def _recover(uplant, theta, v, x, v_hat, J, u, miss, opt, step_max, gain, secant, probe, probe_moves, u_half):
+    """A point the arm missed (miss [B, 1]) is servoed back to in the same branch: J measured
+    where the arm is (probes), then up to `recover_steps` trust-region Newton moves (each capped
+    at step_max per joint, limit-weighted), only where still missed (a masked arm does not move).
+    -> (theta, v, x, v_hat, J, robot moves [B, 1], still missed [B, 1])."""
+    m4 = miss[..., None, None]
+    J = torch.where(m4, probe(theta, v_hat), J)
+    moves = miss * float(probe_moves)
+    for _ in range(opt.recover_steps):
+        step, _, _ = _newton_step(J, theta, u - v_hat, opt.margin)
+        cmd, _ = uplant.command(theta + _limited(theta, _capped(step, step_max)))
+        cmd = torch.where(miss.unsqueeze(-1), cmd, theta)
+        v_new, x_new, vh_new = _look(uplant, cmd, J, theta, v_hat, gain)
+        keep = miss.unsqueeze(-1)
+        if not secant.noisy:  # (noisy: the probes just measured J; a short move teaches it noise)
+            J = torch.where(m4, secant(J, theta, v, cmd, v_new), J)
+        theta = cmd
+        v, x, v_hat = torch.where(keep, v_new, v), torch.where(keep, x_new, x), torch.where(keep, vh_new, v_hat)
+        moves = moves + miss
+        miss = miss & (((u - v_hat) * u_half).norm(dim=-1) > opt.far_px)
+    return theta, v, x, v_hat, J, moves, miss
 
 
 # ---------------------------------------------------------------------------------------------
@@ -465,4 +689,19 @@ def trajectory_report(errors, theta: torch.Tensor, extra: Dict, report_step: int
         r["lap_drift_last_two_laps_rad"] = float((prev - last).abs().amax())
     r["robot_moves_per_point"] = r.pop("robot_moves_per_query")
     r["coarse_moves_per_point"] = float(extra["coarse"].to(torch.float64).mean())
+    r["coarse_moves"] = int(extra["coarse"][:, 1:].sum())  # after the first point (whose move is coarse)
+    if "recovered" in extra:
+        r["recovered_points"] = int(extra["recovered"].sum())
+    if "pixel_true" in extra:  # where the arm really is in the images, without the sensor's error
+        r["pixel_true"] = summarise(extra["pixel_true"])
+    st = extra.get("start") or {}
+    if st:
+        r["start_branch"] = {"candidate_per_seed": [int(v) for v in st["candidate"]],
+                             "criterion_first_choice_per_seed": [int(v) for v in st["first_choice"]],
+                             "candidates_per_seed": [int(v) for v in st["n_candidates"]],
+                             "viable_per_seed": [int(v) for v in st["n_viable"]],
+                             "reason_per_seed": [START_REASONS[int(v)] for v in st["reason"]],
+                             "predicted_room_per_seed": [round(float(v), 4) for v in st["room"]],
+                             "predicted_cond_per_seed": [round(float(v), 2) for v in st["cond"]],
+                             "seeds_off_criterion_choice": int((st["candidate"] != st["first_choice"]).sum())}
     return r

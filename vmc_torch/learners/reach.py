@@ -251,13 +251,25 @@ class Broyden(ReachPart):
 
 
 # ---------------------------------------------------------------------------------------- helpers
-def probe_jacobian(plant: UnitPlant, theta: torch.Tensor, v: torch.Tensor, delta: float) -> torch.Tensor:
+def probe_jacobian(plant: UnitPlant, theta: torch.Tensor, v: torch.Tensor, delta: float,
+                   central: bool = False) -> torch.Tensor:
     """The image Jacobian du/dtheta [..., 4, n] at theta [..., n] (seen at v [..., 4]) by one
-    small move of each joint in turn (n robot moves), each towards the inside of its range."""
+    small move of each joint in turn (n robot moves), each towards the inside of its range.
+    central: a move of delta each way instead (2n moves, v unused): the curvature's error cancels,
+    so delta may be large against a noisy sensor's error (kept inside the limits: the step
+    shrinks for a joint nearer its limit than delta)."""
     n = theta.shape[-1]
     sign = torch.where(theta > 0, -1.0, 1.0).to(theta)
     cols = []
     for i in range(n):  # one move per joint: n is the arm's, not a batch axis
+        if central:
+            d = torch.minimum(torch.full_like(theta[..., i], delta), 1 - theta[..., i].abs()).clamp_min(1e-3)
+            up, down = theta.clone(), theta.clone()
+            up[..., i], down[..., i] = up[..., i] + d, down[..., i] - d
+            v_up, _ = plant.observe(up.clamp(-1, 1))
+            v_down, _ = plant.observe(down.clamp(-1, 1))
+            cols.append((v_up - v_down) / (2 * d).unsqueeze(-1))
+            continue
         d = delta * sign[..., i]
         moved = theta.clone()
         moved[..., i] = moved[..., i] + d
