@@ -227,7 +227,7 @@ def _train_batch(plant, model, seeds, n_train, noise_seed, log_dir, log_every, p
                         streams={k: v[:, step:] for k, v in streams.items()}, stop=stop, **fit)
             step, moves = step + learner.steps_done, moves + learner.robot_moves
             compile_seconds += learner.compile_seconds
-            if step < n_train or checkpoints.stopping:
+            if step < n_train or checkpoints.stopping or checkpoints.keeps_finished(seeds):
                 checkpoints.save(seeds, learner, step, moves, uplant.generator,
                                  seconds + time.perf_counter() - t0 - compile_seconds)
                 stop = checkpoints.stopper()  # the next interval from now

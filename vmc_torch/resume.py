@@ -68,11 +68,17 @@ class Checkpoints:
     meta: Dict = field(default_factory=dict)
     flag: object = None
     log_every: int = 500
+    n_seeds: int = 0  # the run's seeds: a batch of fewer saves its finished state (another may be cut)
     owner: int = field(default_factory=os.getpid)  # the main process (a forked batch watches it)
 
     def path(self, seeds: Sequence[int]) -> Path:
         seeds = list(seeds)
         return Path(self.directory) / f"seeds_{seeds[0]}-{seeds[-1]}.safetensors"
+
+    def keeps_finished(self, seeds: Sequence[int]) -> bool:
+        """Whether a batch saves its state at the end of training too: where the run has other
+        batches, whose interrupt would otherwise lose this one's finished work."""
+        return len(seeds) < self.n_seeds
 
     @property
     def stopping(self) -> bool:

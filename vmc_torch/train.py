@@ -108,7 +108,8 @@ def train_and_evaluate(cfg, device, dtype, run_dir: Path, guard: resume.SignalGu
     source = source_dir(cfg, run_dir)
     ck = cfg.checkpoint
     checkpoints = resume.Checkpoints(source / resume.STATE_DIR, ck.every_steps, ck.every_minutes,
-                                     pipeline.checkpoint_meta(model, plant, config), guard.flag, cfg.log.every)
+                                     pipeline.checkpoint_meta(model, plant, config), guard.flag, cfg.log.every,
+                                     cfg.n_seeds)
     done = finished_training(source / "checkpoint.safetensors", checkpoints.meta, cfg.data.n_train, device, dtype)
     if cfg.resume and done is None and not resume.saved_states(checkpoints.directory):
         raise ConfigError(f"resume={cfg.resume!r} holds no checkpoint of a training run "
