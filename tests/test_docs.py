@@ -166,3 +166,21 @@ def test_the_quick_commands_run(tmp_path):
         assert proc.returncode == 0, (app, pick[app], proc.stderr[-2000:])
     proc = _run(["python", "-m", "vmc_torch.aggregate", "outputs"], tmp_path)
     assert proc.returncode == 0 and (tmp_path / "outputs" / "aggregate.md").is_file(), proc.stderr[-2000:]
+
+
+def test_the_python_blocks_run():
+    """The README's Python blocks, executed with a tiny protocol (n_train 300, n_test 100)."""
+    import torch
+
+    text = (ROOT / "README.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", text, re.S)
+    assert blocks
+    n = torch.get_num_threads()
+    try:
+        for code in blocks:
+            code = code.replace("n_train=5000", "n_train=300").replace("n_test=1000", "n_test=100")
+            scope: dict = {}
+            exec(compile(code, "README.md", "exec"), scope)  # noqa: S102
+            assert scope["errors"] is not None
+    finally:
+        torch.set_num_threads(n)
