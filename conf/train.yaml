@@ -11,8 +11,10 @@ n_seeds: 1
 seed: 0
 device: cpu
 dtype: float32
-compile: auto  # torch.compile the training step: true | false | auto (runs of >= 20,000 steps; compile_seconds apart)
-steps_per_call: 0  # compiled: training steps per call of one graph, below 8 seeds a process (0 = auto: 1; 4 for long runs, README speed)
+compile: auto  # torch.compile the training step: true | false | auto (where inductor's cache holds the job, or a run long enough to repay compiling; docs/performance.md)
+seeds_per_batch: 0  # seeds trained in one pass; the partition (so every network) depends on this and n_seeds only (0 = 10; a GPU: all)
+workers: 0  # CPU processes running batches at once; changes no number (0 = one per core)
+steps_per_call: 0  # compiled: training steps per call of one graph (0 = 1)
 
 hydra:
   run:

@@ -11,13 +11,9 @@ step --t (default 80 % of n_train) on its own seeds' data and random streams, on
 the step compiled and run as `fit` runs it (vmc_torch.learners.compiled.StepRunner). After one
 call that compiles (--warmup steps: every shape a step takes late in training), --blocks blocks of
 --steps / --blocks steps are timed; it prints the ms per step of each block (process CPU time) and
-their minimum. --guards all: every call checks all of dynamo's guards (fit skips those that do not
-tell the cached graphs apart, and calls a key's graph without dynamo after its first call); --direct
-off: every call through dynamo, its guards skipped; both (either option): blocks of each,
-alternately, in one process. --steps-per-call
-k > 1: each block is a call of Learner.fit on its samples, k steps a compiled call. --profile adds
-torch.profiler's table over 300 more steps (the graph's kernels show with inductor's
-`cpp.enable_kernel_profile` and no cpp_wrapper).
+their minimum. --eager: the eager step instead. --steps-per-call k > 1: each block is a call of
+Learner.fit on its samples, k steps a compiled call. --profile adds torch.profiler's table over
+300 more steps.
 """
 from __future__ import annotations
 
@@ -39,10 +35,7 @@ def main(argv=None) -> None:
     ap.add_argument("--blocks", type=int, default=3)
     ap.add_argument("--warmup", type=int, default=300, help="steps run (and compiled) before the timed blocks")
     ap.add_argument("--t", type=int, default=-1, help="the step training resumes from (-1: 80 %% of n_train)")
-    ap.add_argument("--guards", choices=("skip", "all", "both"), default="skip",
-                    help="skip: as fit runs the step; all: every guard every call; both: alternate blocks")
-    ap.add_argument("--direct", choices=("on", "off", "both"), default="on",
-                    help="on: a key's later calls run its graph without dynamo (as fit does); off: through dynamo")
+    ap.add_argument("--eager", action="store_true", help="time the eager step")
     ap.add_argument("--steps-per-call", type=int, default=1,
                     help="k > 1: the blocks run through Learner.fit(compile=True, steps_per_call=k), k steps a graph")
     ap.add_argument("--profile", action="store_true")
@@ -57,11 +50,7 @@ def main(argv=None) -> None:
     seeds = loaded.meta["seeds"][:n]
     n_train = learner.n_train
     t0 = int(0.8 * n_train) if args.t < 0 else args.t
-    if args.guards != "skip" and args.direct != "on":
-        raise SystemExit("--guards all|both with --direct off|both: one comparison at a time")
-    modes = {"skip": ("skip",), "all": ("all",), "both": ("skip", "all")}[args.guards]
-    if args.direct != "on":
-        modes = {"off": ("dynamo",), "both": ("skip", "dynamo")}[args.direct]
+    modes = ("eager",) if args.eager else ("compiled",)
     if not 0 <= t0 < n_train - args.warmup - len(modes) * args.steps - 301:  # each mode runs --steps steps
         raise SystemExit(f"--t {t0} with --steps {args.steps} does not fit in n_train {n_train}")
     theta, _, u = pipeline.make_training_data(plant, seeds, n_train)
@@ -69,8 +58,7 @@ def main(argv=None) -> None:
     U, TH = norm.u_to_unit(u), norm.theta_to_unit(theta)
     streams = pipeline.draw_streams(learner, seeds, n_train)
     uplant = UnitPlant(plant, limiter=learner.limiter)
-    runners = {g: StepRunner(learner.step, learner.shape_key, True, plant.device, skip_guards=g != "all",
-                             direct=g == "skip") for g in modes}
+    runners = {g: StepRunner(learner.step, learner.shape_key, g == "compiled", plant.device) for g in modes}
     ts = torch.arange(n_train, dtype=learner.dtype)
     check = {"next": t0}
 
@@ -80,12 +68,11 @@ def main(argv=None) -> None:
                         streams={k: v[:, a:b] for k, v in streams.items()}, steps_per_call=args.steps_per_call)
             runner.compiles = max(runner.compiles, learner.compiles)  # the shape keys a fit call ran
             return
-        with runner.loop():
-            for t in range(a, b):  # fit's loop: the host-side checks between chunks, run_step's look-ahead
-                if t >= check["next"]:
-                    check["next"] = t + max(1, learner.prepare_chunk(t, n_train - t))
-                learner.run_step(runner, ts[t], U[:, t], TH[:, t], uplant, U[:, t + 1],
-                                 **{k: v[:, t] for k, v in streams.items()})
+        for t in range(a, b):  # fit's loop: the host-side checks between chunks, run_step's look-ahead
+            if t >= check["next"]:
+                check["next"] = t + max(1, learner.prepare_chunk(t, n_train - t))
+            learner.run_step(runner, ts[t], U[:, t], TH[:, t], uplant, U[:, t + 1],
+                             **{k: v[:, t] for k, v in streams.items()})
 
     c0 = time.perf_counter()
     for runner in runners.values():  # each runner's first call under a key checks every guard
@@ -103,10 +90,10 @@ def main(argv=None) -> None:
             ms[g].append((time.process_time() - c0) / per * 1e3)
     for g, runner in runners.items():
         new = runner.compiles - first[g]
-        label = {"skip": "fit's calls", "all": "every guard", "dynamo": "through dynamo"}[g]
+        label = g
         print(f"{label}: ms per step (process CPU time, {per} steps a block): {', '.join(f'{x:.3f}' for x in ms[g])}; "
               f"min {min(ms[g]):.3f}" + (f" ({new} new shape(s) in the blocks: they recompiled)" if new else "")
-              + (f"; {runner.direct_calls} calls without dynamo" if runner.direct_calls else ""))
+              )
     if args.profile:
         from torch.profiler import ProfilerActivity, profile
 

@@ -135,8 +135,9 @@ class TrainApp:
     dtype: str = "float32"
     threads: int = 0  # torch CPU threads; 0 = auto: 1 for up to 2 seeds (small tensors), all cores for more
     compile: str = "auto"  # the training step through torch.compile: true | false | auto (on for runs long enough to repay compiling, README speed)
-    workers: int = 0  # CPU: processes that each train a shard of the seeds in one pass; 0 = auto (one per core for > 2 seeds)
-    steps_per_call: int = 0  # compiled training steps per call of one graph (fewer than 8 seeds a process); 0 = auto (1; README speed)
+    seeds_per_batch: int = 0  # seeds trained in one pass (the partition, so every network, depends on this and n_seeds only); 0 = 10; a GPU: all
+    workers: int = 0  # CPU: processes that run batches of seeds at once (no effect on any number); 0 = auto (one per core)
+    steps_per_call: int = 0  # compiled training steps per call of one graph (a learner that does not look ahead); 0 = 1
     checkpoint: CheckpointConf = field(default_factory=CheckpointConf)
     resume: Optional[str] = None  # an interrupted run's directory: continue it there (same overrides)
 
@@ -198,7 +199,8 @@ class EvaluateApp:
     device: str = "cpu"
     dtype: str = "float32"
     threads: int = 1  # torch CPU threads
-    workers: int = 0  # isolated task on a CPU: processes, each a shard of the seeds; 0 = auto (one per core for > 2 seeds)
+    seeds_per_batch: int = 0  # isolated task: seeds that reach in one pass (as training's); 0 = 10; a GPU: all
+    workers: int = 0  # isolated task on a CPU: processes that run batches of seeds at once (no effect on any number); 0 = auto
     compile: str = "false"  # isolated task: each chunk's reach through torch.compile: true | false | auto (= false; README speed)
     deploy: str = "none"  # none: the plant it was trained on | imperfect: a seeded true plant with lab errors | rendered: pybullet renders it (vmc_torch.render)
     imperfect: ImperfectConf = field(default_factory=ImperfectConf)
@@ -237,6 +239,7 @@ def validate_train_app(cfg) -> None:
     check_positive("log.every", cfg.log.every)
     check_positive("threads", cfg.threads, minimum=0)  # 0: auto
     check_positive("workers", cfg.workers, minimum=0)  # 0: auto
+    check_positive("seeds_per_batch", cfg.seeds_per_batch, minimum=0)  # 0: the default
     check_checkpoint(cfg.checkpoint, cfg.log.every)
     if cfg.seed < 0:
         raise ConfigError(f"seed must be >= 0, got {cfg.seed}")
@@ -301,6 +304,7 @@ def validate_evaluate_app(cfg) -> None:
     check_positive("chunk", cfg.chunk)
     check_positive("threads", cfg.threads)
     check_positive("workers", cfg.workers, minimum=0)  # 0: auto
+    check_positive("seeds_per_batch", cfg.seeds_per_batch, minimum=0)  # 0: the default
     eval_compile(cfg.compile, "compile")
     if cfg.task.n_points is not None:
         check_positive("task.n_points", cfg.task.n_points, minimum=2)

@@ -8,11 +8,6 @@ A thin shell: the work is vmc_torch.pipeline's.
 """
 from __future__ import annotations
 
-if __name__ == "__main__":  # first, before torch: glibc reads its tunables only at start-up
-    from .malloc import restart_tuned
-
-    restart_tuned()
-
 import csv
 import json
 import sys
@@ -132,7 +127,8 @@ def main(cfg) -> None:
     elif name == "isolated":
         errors = pipeline.evaluate_isolated(learner, plant, cfg.n_test, criteria, cfg.fine_steps, cfg.seed, cfg.chunk,
                                             limiter=limiter, noise_seed=cfg.seed, normaliser=trained_on.normaliser,
-                                            workers=cfg.workers, compile=eval_compile(cfg.compile, "compile"))
+                                            workers=cfg.workers, compile=eval_compile(cfg.compile, "compile"),
+                                            seeds_per_batch=cfg.seeds_per_batch)
         report = pipeline.reports(errors, cfg.report_step)
     else:
         report, extra_results = run_trajectory(cfg, learner, uplant, plant, meta, criteria, run_dir)

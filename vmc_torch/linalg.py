@@ -12,11 +12,9 @@ from __future__ import annotations
 
 import torch
 
-# the written-out forms cost compile time (a cold one-seed sc run: 133 s against 80 s; inductor's
-# cache keeps it) and save it per step (one seed late in training: 0.58 -> 0.43 ms, this CPU);
-# below 32 items stay eager-form: ksom's step (one configuration per seed) for up to 31 seeds a
-# process, and sc's first 16-slot windows of one seed
-UNROLL_MIN_BATCH = 32
+# Compiled, every op over a batch of small items takes its written-out form whatever the batch
+# (`written_out`): one formulation for every batch size, so a seed's network does not depend on
+# how many seeds share its batch through a switch of arithmetic.
 # Cholesky of a matrix that rounding made non-positive: the pivot is floored here instead of
 # becoming NaN (LAPACK would stop and leave garbage); an RLS R carries a ridge, so it never binds
 SPD_PIVOT_FLOOR = 1e-30
@@ -27,17 +25,17 @@ def mat_vec(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     return (M @ v.unsqueeze(-1)).squeeze(-1)
 
 
-def written_out(batch: int) -> bool:
-    """Whether an op over `batch` small items takes its written-out form (this module's solve, the
-    plant's forward kinematics by joint, sc's quadratic features): under torch.compile and for at
-    least UNROLL_MIN_BATCH items (scripts/bench_step.py, README, Speed)."""
-    return torch.compiler.is_compiling() and batch >= UNROLL_MIN_BATCH
+def written_out(batch: int = 0) -> bool:
+    """Whether an op over small items takes its written-out form (this module's solve, the
+    plant's forward kinematics by joint, sc's quadratic features): under torch.compile, for any
+    batch (`batch` is not read: kept so call sites name what they batch over)."""
+    return torch.compiler.is_compiling()
 
 
 def solve_spd_right(R: torch.Tensor, Q: torch.Tensor) -> torch.Tensor:
     """A = Q R^-1 for R [..., F, F] symmetric positive definite, Q [..., k, F] -> A [..., k, F].
 
-    Under torch.compile and for at least UNROLL_MIN_BATCH matrices: `solve_spd_right_unrolled`;
+    Under torch.compile: `solve_spd_right_unrolled`;
     otherwise LAPACK, by Cholesky above 4 x 4 (a third faster than LU at 14 x 14), by LU up to it
     (as sc's linear RLS always solved)."""
     if written_out(R.shape[:-2].numel()):
@@ -80,31 +78,5 @@ def solve_spd_right_unrolled(R: torch.Tensor, Q: torch.Tensor) -> torch.Tensor:
 
 
 def batch_inner(x: torch.Tensor) -> torch.Tensor:
-    """x [..., a, b] -> [a, b, ...] stored contiguously.  Compiled, a plain .contiguous() is a
-    pointwise copy that inductor inlines into its consumers (strided, scalar loads again); its
-    stride-order prim materialises the copy once."""
-    x = x.movedim((-2, -1), (0, 1))
-    if torch.compiler.is_compiling() and _prims_registered:
-        return torch.ops.prims.inductor_force_stride_order(x, _contiguous_strides(x.shape))
-    return x.contiguous()
-
-
-_prims_registered = False
-
-
-def register_compile_ops() -> None:
-    """Register inductor's prims (`batch_inner`) before compiling (vmc_torch.learners.compiled
-    does): importing them costs ~1 s, so it is not done at import; without them a compiled solve
-    is right but slower."""
-    global _prims_registered
-    import torch._inductor.inductor_prims  # noqa: F401
-
-    _prims_registered = True
-
-
-def _contiguous_strides(shape) -> list:
-    strides, step = [], 1
-    for size in reversed(shape):
-        strides.append(step)
-        step *= size
-    return strides[::-1]
+    """x [..., a, b] -> [a, b, ...] stored contiguously (each entry a contiguous [...])."""
+    return x.movedim((-2, -1), (0, 1)).contiguous()

@@ -1,6 +1,6 @@
-"""The library's pipeline: build a plant and a learner from plain values, train S networks (one
-process, or on a CPU a shard of the seeds per core), save and load checkpoints, evaluate on
-isolated targets and track paths.  The entry points (train, evaluate, calibrate) are thin Hydra
+"""The library's pipeline: build a plant and a learner from plain values, train S networks (in
+batches of seeds, `seed_batches`; on a CPU `workers` processes run batches at once), save and
+load checkpoints, evaluate on isolated targets and track paths.  The entry points (train, evaluate, calibrate) are thin Hydra
 shells over these functions; scripts and tests call them directly.
 
 Random streams: seed s draws its initial conditions from generator 4 s, its training data from
@@ -9,8 +9,12 @@ batch, 4 seed_0 + 3.
 """
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
+import platform
+import signal
+import sys
 import time
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -21,7 +25,8 @@ import torch
 from . import checkpoint
 from .errors import CheckpointError, ConfigError
 from .learners import LEARNERS, Learner, UnitPlant, build_learner, get_learner
-from .learners.compiled import compile_in_process, resolve_compile
+from .learners.compiled import (AUTO_MIN_STEPS, CompileLedger, compile_in_process, compile_setting, compile_support,
+                                 resolve_compile)
 from .metrics import TARGET_DIM, criterion_report
 from .plant import Plant
 from .tasks import isolated_targets, run_isolated
@@ -71,8 +76,8 @@ def draw_streams(learner: Learner, seeds: Sequence[int], n_train: int) -> Dict[s
 class Trained:
     """What `train` returns: the learner (seed axis = the seeds in order), the plant it was
     trained on, and the seconds spent making data, training and compiling the training step
-    (compile=True; apart from train_seconds).  A sharded run: the whole pool, start and join
-    included, less the slowest shard's data and compile seconds."""
+    (compile=True; apart from train_seconds).  Several batches: the whole run, start and join
+    included, less the data and compile seconds (the slowest process's where they ran at once)."""
 
     learner: Learner
     plant: Plant
@@ -80,59 +85,137 @@ class Trained:
     train_seconds: float
     compile_seconds: float = 0.0
     compiled: bool = False  # the training step ran compiled (compile requested and the platform could)
+    batches: List[List[int]] = None  # the seeds of each batch trained in one pass (seed_batches)
+    workers: int = 1  # processes that ran the batches
 
 
 def train(plant: Plant, model: Mapping, seeds: Sequence[int], n_train: int, *, noise_seed: Optional[int] = None,
           workers: int = 0, log_dir: Optional[Path] = None, log_every: int = 500, progress: bool = False,
           compile="false", sync_check: bool = False, steps_per_call: int = 0,
-          checkpoints=None) -> Trained:
+          checkpoints=None, seeds_per_batch: int = 0, warm_up: bool = True) -> Trained:
     """Train one network per seed on its own data stream of n_train samples.
 
     model: {name, **options} (see each learner's Options); noise_seed: the sensor-noise stream's
-    seed (default seeds[0]); workers: processes on a CPU (0 = auto: one per core for more than 2
-    seeds, see shard_seeds); log_dir: TensorBoard events into log_dir/tb/seed_<k> (None: none);
+    seed (default seeds[0]); seeds_per_batch: the seeds trained in one pass (0: SEEDS_PER_BATCH;
+    see seed_batches: the partition, and so every network, depends on nothing else); workers:
+    processes on a CPU that run batches at once (0 = auto: one per core, at most one per batch;
+    no effect on any number); log_dir: TensorBoard events into log_dir/tb/seed_<k> (None: none);
     compile: true | false | auto (or a bool): the training step compiled by torch.compile
-    (vmc_torch.learners.compiled; auto: for runs long enough to repay it; falls back to the eager
+    (vmc_torch.learners.compiled; auto: where inductor's cache holds this job's graphs, or the run
+    is long enough to repay compiling them, see resolve_compile; falls back to the eager
     step, with a one-line message, where the platform has no compiler); steps_per_call: compiled
     steps per call of one graph (Learner.fit; 0: the default, learners.compiled.STEPS_PER_CALL);
     sync_check: on CUDA every training step runs under torch.cuda.set_sync_debug_mode("error").
+    warm_up: compile=auto on a cold cache (training eagerly) with a core to spare: a detached
+    background process compiles the job, so that the next run finds it cached (_warm_up_in_background).
     checkpoints: a vmc_torch.resume.Checkpoints: each batch of seeds continues from its saved state,
     saves it as that says and at an interrupt (then raises resume.Interrupted); None: neither."""
     seeds = list(seeds)
     noise_seed = seeds[0] if noise_seed is None else noise_seed
-    compile = resolve_compile(compile, plant.device, n_train)
     name, _ = model_options(model)
-    # a model-based learner trains nothing: no processes to shard over
-    shards = [seeds] if get_learner(name).model_based else shard_seeds(seeds, workers, plant.device)
-    if len(shards) == 1:
-        return _train_batch(plant, model, seeds, n_train, noise_seed, log_dir, log_every, progress, compile,
-                            sync_check, steps_per_call, checkpoints=checkpoints)
-    t0 = time.perf_counter()
+    # a model-based learner trains nothing: one batch
+    batches = [seeds] if get_learner(name).model_based else seed_batches(seeds, seeds_per_batch, plant.device)
+    n_workers = batch_workers(workers, len(batches), plant.device)
+    ledger = CompileLedger.default()
+    keys = {len(b): compile_key(model, plant, len(b), n_train, steps_per_call) for b in batches}
+    warm = all(ledger.holds(k) for k in keys.values())
+    setting, compile = compile_setting(compile), resolve_compile(compile, plant.device, n_train, warm=warm)
     _FORKED.update(plant=plant, model=dict(model), n_train=n_train, noise_seed=noise_seed, log_dir=log_dir,
-                   log_every=log_every, compile=compile, steps_per_call=steps_per_call, checkpoints=checkpoints)
-    try:  # fork: the workers share the plant as it is (nothing is re-imported or pickled)
-        with multiprocessing.get_context("fork").Pool(len(shards)) as pool:
-            parts = pool.starmap(_train_shard, [(sh, progress and i == 0) for i, sh in enumerate(shards)])
+                   log_every=log_every, compile=compile, steps_per_call=steps_per_call, checkpoints=checkpoints,
+                   sync_check=sync_check, ledger=ledger, keys=keys)
+    try:
+        if (setting == "auto" and not compile and not warm and warm_up and n_train >= AUTO_MIN_STEPS
+                and plant.device.type == "cpu" and (os.cpu_count() or 1) > n_workers
+                and compile_support(plant.device) is None):
+            pid = _warm_up_in_background(batches)
+            print(f"compile=auto: inductor's cache does not hold this job's graphs, so it trains eagerly; "
+                  f"a background process (pid {pid}, a spare core) compiles them for the next run", file=sys.stderr)
+        if len(batches) == 1:
+            with batch_threads(plant.device):
+                out = _run_batch(batches[0], progress)
+            out.batches, out.workers = batches, 1
+            return out
+        t0 = time.perf_counter()
+        if n_workers == 1:  # one after the other, in this process
+            with batch_threads(plant.device):
+                parts = [_as_part(_run_batch(b, progress and i == 0)) for i, b in enumerate(batches)]
+            data_seconds, compile_seconds = sum(p[2] for p in parts), sum(p[3] for p in parts)
+        else:  # fork: the workers share the plant as it is (nothing is re-imported or pickled)
+            with multiprocessing.get_context("fork").Pool(n_workers) as pool:
+                parts = pool.starmap(_train_shard, [(b, progress and i == 0) for i, b in enumerate(batches)])
+            data_seconds, compile_seconds = max(p[2] for p in parts), max(p[3] for p in parts)
     finally:
         _FORKED.clear()
-    learner = join_seeds(plant, model, n_train, shards, [p[0] for p in parts])
+    learner = join_seeds(plant, model, n_train, batches, [p[0] for p in parts])
     learner.compact()
     learner.robot_moves_per_sample = torch.cat([p[1] for p in parts]).to(plant.device)
-    data_seconds = max(p[2] for p in parts)
-    compile_seconds = max(p[3] for p in parts)
     return Trained(learner, plant, data_seconds, time.perf_counter() - t0 - data_seconds - compile_seconds,
-                   compile_seconds, all(p[4] for p in parts))
+                   compile_seconds, all(p[4] for p in parts), batches, n_workers)
 
 
-def shard_seeds(seeds: Sequence[int], workers: int, device) -> List[List[int]]:
-    """The seeds each process takes (training, isolated evaluation): all in one pass, or on a CPU
-    with more than 2 seeds one contiguous shard per core (`workers`, 0 = auto; a torch step on small tensors uses one core)."""
+SEEDS_PER_BATCH = 10  # seeds trained in one pass where seeds_per_batch is not given
+
+
+def seed_batches(seeds: Sequence[int], seeds_per_batch: int = 0, device="cpu") -> List[List[int]]:
+    """The seeds trained (and evaluated) in one pass each: consecutive runs of seeds_per_batch
+    seeds (0: SEEDS_PER_BATCH), the last one shorter; on a GPU all in one.  Nothing else (not the
+    cores, not `workers`) changes it, so neither changes a network."""
     seeds = list(seeds)
-    S = len(seeds)
-    n = workers or (min(os.cpu_count() or 1, S) if S > 2 else 1)
-    n = 1 if torch.device(device).type != "cpu" else min(n, S)
-    size = -(-S // n)
-    return [seeds[i:i + size] for i in range(0, S, size)]
+    if seeds_per_batch < 0:
+        raise ConfigError(f"seeds_per_batch must be >= 1 (0: the default, {SEEDS_PER_BATCH}), got {seeds_per_batch}")
+    size = len(seeds) if torch.device(device).type != "cpu" else (seeds_per_batch or SEEDS_PER_BATCH)
+    return [seeds[i:i + size] for i in range(0, len(seeds), max(size, 1))] or [[]]
+
+
+def batch_workers(workers: int, n_batches: int, device) -> int:
+    """Processes that run the batches at once: `workers` (0 = auto: one per core), at most one per
+    batch; one on a GPU."""
+    if torch.device(device).type != "cpu":
+        return 1
+    return max(1, min(workers or os.cpu_count() or 1, n_batches))
+
+
+@contextlib.contextmanager
+def batch_threads(device):
+    """What every batch runs under, in this process or a worker, so that where it runs changes no
+    number: on a CPU one torch thread (the step's tensors are small) and denormals flushed."""
+    if torch.device(device).type != "cpu":
+        yield
+        return
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    torch.set_flush_denormal(True)  # (as the entry points set it for the whole process)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
+def compile_key(model: Mapping, plant: Plant, n_seeds: int, n_train: int, steps_per_call: int = 0) -> str:
+    """What a batch's compiled graphs depend on: the learner and its options, the batch size, the
+    run's length (its schedules), the plant (its fingerprint), device and dtype; the torch and
+    package sources are the ledger's (CompileLedger)."""
+    return repr(sorted(dict(model).items())) + repr((n_seeds, n_train, steps_per_call, str(plant.device),
+                                                     str(plant.dtype), checkpoint.plant_fingerprint(plant)))
+
+
+def provenance(run: "Trained", compile_requested) -> Dict:
+    """results.json's `provenance`: how the networks were made (torch, compiled or eager, the
+    batches of seeds, the workers, the CPU and its vector ISA)."""
+    return {"torch": torch.__version__, "compile": str(compile_requested), "compiled": bool(run.compiled),
+            "batches": [[b[0], b[-1]] for b in (run.batches or []) if b],
+            "seeds_per_batch": max((len(b) for b in run.batches or [[]]), default=0),
+            "workers": run.workers, "threads_per_batch": 1 if run.plant.device.type == "cpu" else None,
+            "cpu": cpu_model(), "isa": torch.backends.cpu.get_cpu_capability(), "python": platform.python_version()}
+
+
+def cpu_model() -> str:
+    """The CPU's model name (Linux: /proc/cpuinfo), else what platform says."""
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    return platform.processor() or platform.machine()
 
 
 def join_seeds(plant: Plant, model: Mapping, n_train: int, shards: Sequence[Sequence[int]],
@@ -160,21 +243,58 @@ def join_seeds(plant: Plant, model: Mapping, n_train: int, shards: Sequence[Sequ
 _FORKED: Dict = {}  # what the forked shard workers read (set just before the pool starts)
 
 
-def _train_shard(seeds, progress):
-    """A worker process: one shard of the seeds, one torch thread -> (state on the CPU, robot
-    moves per sample, data seconds, compile seconds, compiled)."""
-    torch.set_num_threads(1)
-    torch.set_flush_denormal(True)
+def _warm_up_in_background(batches: Sequence[Sequence[int]]) -> int:
+    """Fork a process, detached from this one's session and output, at the lowest priority, that
+    trains the first batch of each batch size compiled (the same shapes, so the same graphs) and
+    enters each in the compile ledger, then exits; its results are thrown away.  -> its pid."""
+    pid = os.fork()
+    if pid:
+        return pid
+    try:  # the child: never returns
+        os.setsid()  # a Ctrl-C of the run is not the warm-up's
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, signal.SIG_DFL)
+        null = os.open(os.devnull, os.O_RDWR)
+        for fd in (0, 1, 2):
+            os.dup2(null, fd)
+        os.nice(19)
+        torch.set_num_threads(1)
+        compile_in_process()
+        _FORKED.update(compile=True, checkpoints=None, log_dir=None)
+        for b in {len(b): b for b in reversed(batches)}.values():
+            _run_batch(list(b), False)
+    finally:
+        os._exit(0)
+
+
+def _run_batch(seeds, progress) -> Trained:
+    """One batch of seeds with the run's arguments (_FORKED), in this process; a compiled batch
+    is entered in the compile ledger (its graphs are in inductor's cache now)."""
     a = _FORKED
+    out = _train_batch(a["plant"], a["model"], seeds, a["n_train"], a["noise_seed"], a["log_dir"], a["log_every"],
+                       progress, a["compile"], a["sync_check"], a["steps_per_call"], checkpoints=a["checkpoints"])
+    if out.compiled:
+        a["ledger"].record(a["keys"][len(seeds)])
+    return out
+
+
+def _train_shard(seeds, progress):
+    """A batch in a worker process -> _as_part's tuple."""
+    torch.set_num_threads(1)  # batch_threads' settings
+    torch.set_flush_denormal(True)
     setup = 0.0  # importing inductor's config (~1.8 s): compile time, as StepRunner books it
-    if a["compile"]:
+    if _FORKED["compile"]:
         t0 = time.perf_counter()
         compile_in_process()
         setup = time.perf_counter() - t0
-    out = _train_batch(a["plant"], a["model"], seeds, a["n_train"], a["noise_seed"], a["log_dir"], a["log_every"],
-                       progress, a["compile"], steps_per_call=a["steps_per_call"], checkpoints=a.get("checkpoints"))
-    # the learner's own state, not a snapshot (state_dict clones): the learner ends with this call;
-    # the set-up is compile time only where the step compiled (StepRunner's rule: a fallback books none)
+    return _as_part(_run_batch(seeds, progress), setup)
+
+
+def _as_part(out: Trained, setup: float = 0.0):
+    """A trained batch as train() joins it: (state on the CPU, robot moves per sample, data
+    seconds, compile seconds, compiled).  The learner's own state, not a snapshot (state_dict
+    clones): the learner ends with this call; the set-up is compile time only where the step
+    compiled (StepRunner's rule: a fallback books none)."""
     return ({k: v.cpu() for k, v in out.learner.state.items()}, out.learner.robot_moves_per_sample.cpu(),
             out.data_seconds, out.compile_seconds + (setup if out.compiled else 0.0), out.compiled)
 
@@ -315,44 +435,58 @@ def load(path, device="cpu", dtype=torch.float32, reach: Optional[Mapping] = Non
 def evaluate_isolated(learner: Learner, plant: Plant, n_test: int, criteria: Sequence, fine_steps: int,
                       seed: int = 12345, chunk: int = 8192, limiter: Optional[bool] = None,
                       noise_seed: Optional[int] = None, normaliser=None,
-                      workers: int = 1, compile: bool = False) -> Dict[str, Dict[str, torch.Tensor]]:
+                      workers: int = 1, compile: bool = False,
+                      seeds_per_batch: int = 0) -> Dict[str, Dict[str, torch.Tensor]]:
     """§5.3.1: n_test random reachable targets of `plant` (the same for every seed: `seed`), every
     criterion, coarse + fine_steps fine moves -> {criterion: reach_errors dict of [k+1, S, T]}.
     normaliser: the network's units when `plant` is not the one it was trained on (deployment).
-    workers: CPU processes that each reach with a shard of the seeds, one torch thread each (0 =
-    auto, as training: one per core for more than 2 seeds; the same answers, the seeds being
-    independent); one process where the plant draws sensor noise (one stream for the batch).
-    compile: each chunk's reach through torch.compile (tasks.run_isolated; a graph per criterion and chunk shape,
-    minutes each on a CPU with a cold cache: README speed)."""
+    The networks reach in the batches of `seed_batches` (seeds_per_batch, as training), each
+    with chunk // S targets a chunk, one torch thread; workers: CPU processes that run batches at
+    once (0 = auto, one per core; no effect on any number); one batch where the plant draws
+    sensor noise (one stream for the batch).  compile: each chunk's reach through torch.compile
+    (tasks.run_isolated; a graph per criterion and chunk shape, minutes each on a CPU with a cold
+    cache: docs/performance.md)."""
     g = torch.Generator(device=plant.device).manual_seed(seed)
     targets = isolated_targets(plant, n_test, g)
     noise = None if noise_seed is None else torch.Generator(device=plant.device).manual_seed(noise_seed)
     uplant = UnitPlant(plant, limiter=learner.limiter if limiter is None else limiter, generator=noise,
                        normaliser=normaliser)
     S = learner.n_seeds
-    shards = [list(range(S))] if uplant.draws_noise or learner.model_based else shard_seeds(range(S), workers, plant.device)
-    if len(shards) == 1:
-        return run_isolated(learner, uplant, targets, list(criteria), fine_steps, chunk, compile=compile)
-    _FORKED.update(eval=(learner, uplant, targets, list(criteria), fine_steps, chunk, S, compile))
-    try:  # fork: the workers share the learner and plant as they are
-        with multiprocessing.get_context("fork").Pool(len(shards)) as pool:
-            parts = pool.map(_evaluate_shard, shards)
+    one = uplant.draws_noise or learner.model_based
+    batches = [list(range(S))] if one else seed_batches(range(S), seeds_per_batch, plant.device)
+    _FORKED.update(eval=(learner, uplant, targets, list(criteria), fine_steps, max(1, chunk // S), compile))
+    try:
+        if len(batches) == 1:
+            with batch_threads(plant.device):
+                return run_isolated(learner, uplant, targets, list(criteria), fine_steps, max(1, chunk // S) * S,
+                                    compile=compile)
+        n_workers = batch_workers(workers, len(batches), plant.device)
+        if n_workers == 1:
+            with batch_threads(plant.device):
+                parts = [_evaluate_batch(b) for b in batches]
+        else:  # fork: the workers share the learner and plant as they are
+            with multiprocessing.get_context("fork").Pool(n_workers) as pool:
+                parts = pool.map(_evaluate_shard, batches)
     finally:
         _FORKED.clear()
     return {c: {k: torch.cat([p[c][k] for p in parts], dim=TARGET_DIM[k] - 1) for k in parts[0][c]} for c in parts[0]}
 
 
+def _evaluate_batch(index):
+    """run_isolated for the seeds `index` (positions), with the run's targets a chunk."""
+    learner, uplant, targets, criteria, fine_steps, per_chunk, compile = _FORKED["eval"]
+    errors = run_isolated(learner.select_seeds(index), uplant, targets, criteria, fine_steps,
+                          per_chunk * len(index), compile=compile)
+    return {c: {k: v.cpu() for k, v in e.items()} for c, e in errors.items()}
+
+
 def _evaluate_shard(index):
-    """A worker process: run_isolated for the seeds `index`, with as many targets per chunk as the
-    whole batch would have, one torch thread."""
+    """_evaluate_batch in a worker process, under batch_threads' settings."""
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)
-    learner, uplant, targets, criteria, fine_steps, chunk, S, compile = _FORKED["eval"]
-    if compile:
+    if _FORKED["eval"][-1]:
         compile_in_process()
-    errors = run_isolated(learner.select_seeds(index), uplant, targets, criteria, fine_steps,
-                          max(1, chunk * len(index) // S), compile=compile)
-    return {c: {k: v.cpu() for k, v in e.items()} for c, e in errors.items()}
+    return _evaluate_batch(index)
 
 
 def reports(errors: Mapping[str, Mapping[str, torch.Tensor]], report_step: int) -> Dict[str, Dict]:
@@ -377,4 +511,5 @@ def track(learner: Learner, uplant: UnitPlant, points: torch.Tensor, criterion, 
 
 
 __all__ = ["make_plant", "model_options", "seed_generators", "make_training_data", "Trained", "train",
-           "shard_seeds", "join_seeds", "checkpoint_meta", "save", "Loaded", "load", "evaluate_isolated", "reports", "track"]
+           "seed_batches", "batch_workers", "batch_threads", "compile_key", "provenance", "join_seeds",
+           "checkpoint_meta", "save", "Loaded", "load", "evaluate_isolated", "reports", "track"]

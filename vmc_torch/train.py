@@ -14,11 +14,6 @@ continues from it.
 """
 from __future__ import annotations
 
-if __name__ == "__main__":  # first, before torch: glibc reads its tunables only at start-up
-    from .malloc import restart_tuned
-
-    restart_tuned()
-
 import json
 import shutil
 import sys
@@ -131,10 +126,11 @@ def train_and_evaluate(cfg, device, dtype, run_dir: Path, guard: resume.SignalGu
             run = pipeline.train(plant, model, seeds, cfg.data.n_train, noise_seed=cfg.seed, workers=cfg.workers,
                                  log_dir=run_dir if cfg.log.tensorboard else None, log_every=cfg.log.every,
                                  progress=cfg.log.progress, compile=cfg.compile, steps_per_call=cfg.steps_per_call,
-                                 checkpoints=checkpoints)
+                                 checkpoints=checkpoints, seeds_per_batch=cfg.seeds_per_batch)
         learner = run.learner
         training = {"data_seconds": run.data_seconds, "train_seconds": run.train_seconds,
                     "compile_seconds": run.compile_seconds, "compiled": run.compiled,
+                    "batches": run.batches, "workers": run.workers,
                     "robot_moves_per_sample": learner.robot_moves_per_sample.tolist()}
         pipeline.save(run_dir / "checkpoint.safetensors", learner, plant, seeds, config, extra={"training": training})
         shutil.rmtree(checkpoints.directory, ignore_errors=True)  # the checkpoint above holds the network
@@ -142,7 +138,8 @@ def train_and_evaluate(cfg, device, dtype, run_dir: Path, guard: resume.SignalGu
     t0 = time.perf_counter()
     ev = cfg.eval
     errors = pipeline.evaluate_isolated(learner, plant, ev.n_test, list(ev.criteria), ev.fine_steps, ev.seed, ev.chunk,
-                                        workers=cfg.workers, compile=eval_compile(ev.compile, "eval.compile"))
+                                        workers=cfg.workers, compile=eval_compile(ev.compile, "eval.compile"),
+                                        seeds_per_batch=cfg.seeds_per_batch)
     report = pipeline.reports(errors, ev.report_step)
     eval_seconds = time.perf_counter() - t0
 
@@ -153,7 +150,8 @@ def train_and_evaluate(cfg, device, dtype, run_dir: Path, guard: resume.SignalGu
                "compile": run.compiled, "compile_seconds": run.compile_seconds,
                "mm_per_px": plant.rig.mm_per_px((plant.box_lo + plant.box_hi) / 2),
                # what the learner cost a real robot: plant observations (moves) per training sample
-               "robot_moves_per_sample": float(learner.robot_moves_per_sample.mean())}
+               "robot_moves_per_sample": float(learner.robot_moves_per_sample.mean()),
+               "provenance": pipeline.provenance(run, cfg.compile)}
     if hasattr(learner, "subcluster_counts"):
         counts = learner.subcluster_counts().to(torch.float64)
         live = counts[counts > 0]

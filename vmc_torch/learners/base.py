@@ -294,7 +294,7 @@ class Learner:
         seed per step.  on_log(t, means) gets per-seed running means [S] every log_every steps:
         err_px (the step's fine move vs its target) and, given x_train [S, N, 3] m, err_mm.
         streams: the learner's random streams [S, N, ...] (see draw_streams).  compile: run the
-        step compiled by torch.compile(fullgraph=True, dynamic=False), one graph per shape_key
+        step compiled by torch.compile(fullgraph=True), one graph per shape_key
         (see vmc_torch.learners.compiled); the seconds spent compiling are `self.compile_seconds`.
         steps_per_call: compiled, and where the learner does not look ahead, this many steps per
         call of one graph (`steps`; each chunk of prepare_chunk is cut to a multiple of it, and
@@ -330,45 +330,43 @@ class Learner:
         outputs: List[Dict[str, torch.Tensor]] = []  # a step's [S, ...] or a block's [k, S, ...]
         t, next_check, next_log = 0, 0, min(log_every - t_offset % log_every, N)
         self.end_lookahead()  # the first step: the chunk's window (no step has looked ahead for it)
-        with step.loop():
-            while t < N:
-                if t == next_check:
-                    n = max(1, self.prepare_chunk(t + t_offset, N - t))
-                    next_check = t + (n - n % block if n >= block else n)
-                if block > 1 and t + block <= min(next_check, next_log):  # (a block never looks ahead)
-                    outputs.append(self.run_step(step, ts[t:t + block], u_train[:, t:t + block],
-                                                 theta_train[:, t:t + block], plant, None,
-                                                 **{name: v[:, t:t + block] for name, v in streams.items()}))
-                    n = block
-                else:
-                    # (the last step looks ahead to another view of its own sample: one tensor given
-                    # twice would be a graph of its own)
-                    u_next = u_steps[t + 1] if t + 1 < N else u_train.select(1, t)
-                    out = self.run_step(step if block == 1 else self.step, t_steps[t], u_steps[t], theta_steps[t],
-                                        plant, u_next, **{name: v[t] for name, v in stream_steps.items()})
-                    outputs.append({name: v.unsqueeze(0) for name, v in out.items()} if block > 1 else out)
-                    n = 1
-                t += n
-                if progress is not None:
-                    progress.update(n)
-                if t == next_log:
-                    next_log = min(t + log_every, N)
-                    join = torch.cat if block > 1 else torch.stack
-                    stats = {name: join([o[name] for o in outputs]) for name in outputs[0]}  # [n, S, ...]
-                    window = slice(t - stats["v1"].shape[0], t)
-                    outputs = []
-                    if "robot_moves" in stats:
-                        robot_moves = robot_moves + stats["robot_moves"].sum(0)
-                    if on_log is not None:
-                        means = {"err_px": ((stats.pop("v1") - u_train[:, window].transpose(0, 1)) * u_half).norm(dim=-1).mean(0)}
-                        x1 = stats.pop("x1")
-                        if x_train is not None:
-                            means["err_mm"] = 1000 * (x1 - x_train[:, window].transpose(0, 1)).norm(dim=-1).mean(0)
-                        means.update({k: v.mean(0) for k, v in stats.items()})
-                        with step.paused():  # a callback's own compiled code checks every guard
-                            on_log(t + t_offset, means)
-                if stop is not None and stop(t + t_offset):
-                    break
+        while t < N:
+            if t == next_check:
+                n = max(1, self.prepare_chunk(t + t_offset, N - t))
+                next_check = t + (n - n % block if n >= block else n)
+            if block > 1 and t + block <= min(next_check, next_log):  # (a block never looks ahead)
+                outputs.append(self.run_step(step, ts[t:t + block], u_train[:, t:t + block],
+                                             theta_train[:, t:t + block], plant, None,
+                                             **{name: v[:, t:t + block] for name, v in streams.items()}))
+                n = block
+            else:
+                # (the last step looks ahead to another view of its own sample: one tensor given
+                # twice would be a graph of its own)
+                u_next = u_steps[t + 1] if t + 1 < N else u_train.select(1, t)
+                out = self.run_step(step if block == 1 else self.step, t_steps[t], u_steps[t], theta_steps[t],
+                                    plant, u_next, **{name: v[t] for name, v in stream_steps.items()})
+                outputs.append({name: v.unsqueeze(0) for name, v in out.items()} if block > 1 else out)
+                n = 1
+            t += n
+            if progress is not None:
+                progress.update(n)
+            if t == next_log:
+                next_log = min(t + log_every, N)
+                join = torch.cat if block > 1 else torch.stack
+                stats = {name: join([o[name] for o in outputs]) for name in outputs[0]}  # [n, S, ...]
+                window = slice(t - stats["v1"].shape[0], t)
+                outputs = []
+                if "robot_moves" in stats:
+                    robot_moves = robot_moves + stats["robot_moves"].sum(0)
+                if on_log is not None:
+                    means = {"err_px": ((stats.pop("v1") - u_train[:, window].transpose(0, 1)) * u_half).norm(dim=-1).mean(0)}
+                    x1 = stats.pop("x1")
+                    if x_train is not None:
+                        means["err_mm"] = 1000 * (x1 - x_train[:, window].transpose(0, 1)).norm(dim=-1).mean(0)
+                    means.update({k: v.mean(0) for k, v in stats.items()})
+                    on_log(t + t_offset, means)
+            if stop is not None and stop(t + t_offset):
+                break
         self.end_lookahead()  # a step after fit is not the one the last step looked ahead to
         if outputs and "robot_moves" in outputs[0]:  # stopped between log points: the steps since the last
             robot_moves = robot_moves + torch.cat([o["robot_moves"].view(-1, S) for o in outputs]).sum(0)
@@ -376,7 +374,6 @@ class Learner:
         self.robot_moves_per_sample = robot_moves / max(N, 1)  # [S] robot moves per training sample
         self.compile_seconds = step.compile_seconds
         self.compiles = step.compiles  # the shape keys that compiled (one graph each)
-        self.direct_calls = step.direct_calls  # steps that called their graph without dynamo
         self.compiled = step.compiled
 
     def compact(self) -> None:

@@ -42,13 +42,13 @@ departs from; the learner only commands the arm and looks (no model Jacobian, no
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Dict, List
+from typing import List
 
 import torch
 
 from ..criteria import Candidates, choose
 from ..errors import ConfigError
-from ..linalg import UNROLL_MIN_BATCH, mat_vec, solve_spd_right, written_out
+from ..linalg import mat_vec, solve_spd_right, written_out
 from .base import TEST_TIME, Explores, UnitPlant, broyden_update, check_explore
 from .reach import (Backtrack, Broyden, LandingJacobian, LimitAware, Probe, StallWatch, free_step,
                     step_into_limits)
@@ -287,25 +287,16 @@ class RedundantSOM(Explores, SubclusterSOM):
             return 0.0
         moved = live & (h_sub > 1e-9)
         rows = pack.row(beta)  # [S]: each seed's row of Eq. (21)'s beta
-        if self.sigma_sub > ONE_MOVED_SIGMA or moved.shape[0] < UNROLL_MIN_BATCH:
+        if self.sigma_sub > ONE_MOVED_SIGMA:
             v, _ = plant.observe(bank["theta"])
             v = torch.where(moved.unsqueeze(-1), v, bank["v"])
         else:  # only beta can move (ONE_MOVED_SIGMA): look at those S centres, not at every row
-            seen = self._observe_rows(plant, bank["theta"], rows)
+            seen = plant.observe(bank["theta"][rows])[0]
             v = bank["v"].index_put((rows,), torch.where(moved[rows].unsqueeze(-1), seen, bank["v"][rows]))
         if self.quadratic:  # the model is around the anchor: re-centre it where the anchor moved
             self._recentre(bank, v - bank["v"], rows)
         bank["v"] = v
         return pack.seed_sum(moved.to(self.dtype))
-
-    @staticmethod
-    def _observe_rows(plant: UnitPlant, theta: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
-        """plant.observe of theta [P, 6] at rows [S] -> u [S, 4], over at least UNROLL_MIN_BATCH
-        configurations (rows repeated): the compiled plant then takes the written-out form it
-        takes over all P >= UNROLL_MIN_BATCH rows, and each u has the same bits as there."""
-        extra = max(0, UNROLL_MIN_BATCH - rows.shape[0])
-        padded = torch.cat([rows, rows[:1].expand(extra)]) if extra else rows
-        return plant.observe(theta[padded])[0][:rows.shape[0]]
 
     def _recentre(self, bank, delta, rows) -> None:
         """shift_quadratic on the rows whose anchor moved by delta [P, 4] (0 elsewhere). With

@@ -14,7 +14,7 @@ import torch
 
 from ..criteria import Candidates, Criterion, choose, condition_number
 from ..errors import ConfigError
-from ..linalg import UNROLL_MIN_BATCH, mat_vec
+from ..linalg import mat_vec
 from .base import Learner, SOMOptions, UnitPlant, broyden_update, per_seed, uniform
 
 A_INIT = ("nearest", "random")
@@ -201,13 +201,12 @@ class SubclusterSOM(Learner):
 
     def next_window(self, needs: torch.Tensor) -> None:
         """The next step's rows: its winners' counts + 1 (room for Case I / II(c)) summed over the
-        seeds, rounded up to `pack_step`, at most every seed's window; never below the batch from
-        which the compiled step takes the written-out forms (linalg.UNROLL_MIN_BATCH): a pack
-        changes no result, a form changes the rounding. Late in training the winners hold ~23
-        sub-clusters while the largest bank holds ~50: 10 seeds ~256 rows instead of 10 x 48."""
+        seeds, rounded up to `pack_step`, at most every seed's window (a pack changes no result).
+        Late in training the winners hold ~23 sub-clusters while the largest bank holds ~50:
+        10 seeds ~256 rows instead of 10 x 48."""
         whole = self.n_seeds * self.slots
         need = int(needs)  # the one host read between steps
-        rows = _round_up(max(need, UNROLL_MIN_BATCH), self.pack_step())
+        rows = _round_up(max(need, 1), self.pack_step())
         self.ahead = rows if rows < whole else None
 
     def pack_step(self) -> int:
