@@ -36,7 +36,7 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
-from .errors import ConfigError
+from .errors import ConfigError, DataError
 from .learners import UnitPlant
 from .plant import Plant
 from .robot import Robot
@@ -376,6 +376,8 @@ class RenderedPlant:
         a list of (rgb left, rgb right) per configuration."""
         lead = theta.shape[:-1]
         full = self.robot.full_angles(theta.detach().to(torch.float64)).reshape(-1, len(self.robot.joint_names)).cpu().numpy()
+        if not keep_images:  # a configuration asked for twice in one batch (padding rows) renders once
+            full, inverse = np.unique(full, axis=0, return_inverse=True)
         u = np.empty((full.shape[0], 4))
         x = np.empty((full.shape[0], 3))
         vis = np.empty(full.shape[0], dtype=bool)
@@ -393,6 +395,9 @@ class RenderedPlant:
             images.append(ims)
         self.looks += full.shape[0]
         self.unseen += int((~vis).sum())
+        if not keep_images:
+            inverse = inverse.reshape(-1)
+            u, x, vis = u[inverse], x[inverse], vis[inverse]
         like = dict(device=theta.device, dtype=theta.dtype)
         out = (torch.as_tensor(u, **like).reshape(*lead, 4), torch.as_tensor(x, **like).reshape(*lead, 3),
                torch.as_tensor(vis, device=theta.device).reshape(lead))
@@ -456,18 +461,22 @@ class RenderedUnitPlant(UnitPlant):
     any other look that is unseen marks every row. The caller drops (evaluation) or undoes
     (training) tainted rows."""
 
-    def __init__(self, plant: RenderedPlant, limiter: bool = True, normaliser=None):
+    def __init__(self, plant: RenderedPlant, limiter: bool = True, normaliser=None, stand_in: bool = True):
         super().__init__(plant, limiter=limiter, generator=None, normaliser=normaliser)
+        self.stand_in = stand_in  # False: an unseen look gives NaN pixels (training: a NaN state is undone)
         self.tainted: Optional[torch.Tensor] = None
         self._lead: tuple = ()
         self._recent: list = []
+        self._probes = True
 
     def without_stream(self) -> "RenderedUnitPlant":
         return self
 
-    def track(self, lead: Sequence[int]) -> None:
-        """Start marking rows of leading shape `lead` (clears `tainted`)."""
+    def track(self, lead: Sequence[int], probes: bool = True) -> None:
+        """Start marking rows of leading shape `lead` (clears `tainted`); probes=False: a 2-D look
+        of another shape is not read as a probe (a training step's looks at bank rows)."""
         self._lead = tuple(int(v) for v in lead)
+        self._probes = bool(probes)
         self._recent = []
         self.tainted = torch.zeros(self._lead, dtype=torch.bool, device=self.plant.device)
 
@@ -476,7 +485,7 @@ class RenderedUnitPlant(UnitPlant):
         give the stand-in and are tracked (see the class docstring)."""
         u, x, seen = self.plant.look(self.norm.theta_from_unit(theta_unit))
         hidden = ~seen
-        if bool(hidden.any()):  # (host sync: the rendered plant's loop runs on the host anyway)
+        if self.stand_in and bool(hidden.any()):  # (host sync: the rendered plant's loop runs on the host anyway)
             with torch.no_grad():
                 stand_in = self.plant.model.project(x.to(self.plant.dtype)).to(u)
             u = torch.where(hidden.unsqueeze(-1), stand_in, u)
@@ -490,7 +499,7 @@ class RenderedUnitPlant(UnitPlant):
         if lead == self._lead:
             flat |= hidden.reshape(-1)
             self._recent = (self._recent + [theta_unit.detach().reshape(-1, n)])[-3:]
-        elif theta_unit.dim() == 2 and self._recent:
+        elif self._probes and theta_unit.dim() == 2 and self._recent:
             if bool(hidden.any()):
                 rows = theta_unit.detach()[hidden]  # [h, n]
                 recent = torch.stack(self._recent)  # [r, B, n]
@@ -556,6 +565,15 @@ def renders_per_second(plant: RenderedPlant, n: int = 8, generator: Optional[tor
     return (plant.scene.renders - renders) / max(plant.scene.render_seconds - seconds, 1e-9)
 
 
+def _non_finite_seeds(state: dict, S: int) -> torch.Tensor:
+    """[S] bool: the seeds whose state holds a non-finite value."""
+    bad = torch.zeros(S, dtype=torch.bool, device=next(iter(state.values())).device)
+    for v in state.values():
+        if v.is_floating_point():
+            bad |= ~torch.isfinite(v.reshape(S, -1)).all(dim=1)
+    return bad
+
+
 def _restore_seeds(state: dict, before: dict, bad: torch.Tensor) -> None:
     """Put back, in place, the state of the seeds `bad` [S] bool from `before` (a step that used an
     unseen look is undone). A bank that grew in the step keeps its new rows zero for them (their
@@ -573,7 +591,8 @@ def _restore_seeds(state: dict, before: dict, bad: torch.Tensor) -> None:
 def train_rendered(plant: RenderedPlant, model, seeds: Sequence[int], n_train: int, progress: bool = False):
     """pipeline.train's work on the rendered plant, eagerly (pybullet renders inside each look):
     each seed's training data are configurations whose LED is seen (unseen draws skipped); a step
-    that used an unseen look (RenderedUnitPlant.tainted) is undone for that seed and counted.
+    that used an unseen look (NaN pixels that reached its seed's state) is undone for that seed
+    and counted.
     Random streams as pipeline's (generator 4 s + k). -> (pipeline.Trained, {"skipped_steps": [S],
     "skipped_step_share", "renders", "render_seconds", "renders_per_second", ...})."""
     from .learners import build_learner
@@ -594,7 +613,9 @@ def train_rendered(plant: RenderedPlant, model, seeds: Sequence[int], n_train: i
     data_unseen = (plant.unseen - unseen0) / max(plant.looks - looks0, 1)
     norm = plant.normaliser
     u_unit, theta_unit = norm.u_to_unit(u), norm.theta_to_unit(theta)
-    uplant = RenderedUnitPlant(plant, limiter=learner.limiter)
+    # an unseen look gives NaN: a step whose state it reaches is undone for that seed (a step's looks
+    # at padded bank rows it then drops never count)
+    uplant = RenderedUnitPlant(plant, limiter=learner.limiter, stand_in=False)
     streams = draw_streams(learner, seeds, n_train)
     S = len(seeds)
     skipped = torch.zeros(S, dtype=torch.long)
@@ -604,14 +625,12 @@ def train_rendered(plant: RenderedPlant, model, seeds: Sequence[int], n_train: i
         from tqdm import tqdm
 
         bar = tqdm(total=n_train, desc=f"train {name} x{S} (rendered)", unit="step", mininterval=1.0)
-    looks1, unseen1 = plant.looks, plant.unseen
     t0 = time.perf_counter()
     for t in range(n_train):  # the host loop of a rendered plant: one step, then its check
         before = {k: v.clone() for k, v in learner.state.items()}
-        uplant.track((S,))
         out = learner.train_step(t, u_unit[:, t], theta_unit[:, t], uplant, **{k: v[:, t] for k, v in streams.items()})
-        bad = uplant.tainted
-        if bool(bad.any()):
+        bad = _non_finite_seeds(learner.state, S)
+        if bool(bad.any()):  # (host sync: the rendered plant's loop runs on the host anyway)
             _restore_seeds(learner.state, before, bad)
         skipped += bad.cpu().long()
         if "robot_moves" in out:
@@ -626,7 +645,6 @@ def train_rendered(plant: RenderedPlant, model, seeds: Sequence[int], n_train: i
     learner.compact()
     info = {"skipped_steps": skipped.tolist(), "skipped_step_share": float(skipped.sum()) / (S * n_train),
             "data_unseen_share": data_unseen,
-            "step_looks_unseen_share": (plant.unseen - unseen1) / max(plant.looks - looks1, 1),
             "renders": plant.scene.renders, "render_seconds": plant.scene.render_seconds,
             "renders_per_second": plant.renders_per_second}
     return Trained(learner, plant, data_seconds, train_seconds), info
@@ -667,6 +685,9 @@ def evaluate_isolated_rendered(learner, plant: RenderedPlant, n_test: int, crite
         e = concat_targets(parts)
         ok = ~torch.cat(tainted, dim=1).any(dim=0)  # [T]: no seed's reach saw an unseen look
         index = ok.nonzero().squeeze(-1)
+        if index.numel() == 0:
+            raise DataError(f"rendered plant: every one of the {T} targets had a look whose LED was not seen "
+                            f"(criterion {c}); the network's moves leave the images (train it longer?)")
         name = c if isinstance(c, str) else getattr(c, "__name__", "custom")
         kept[name] = {k: v.index_select(TARGET_DIM[k], index.to(v.device)) for k, v in e.items()}
         lost[name] = 1.0 - index.numel() / T
@@ -692,8 +713,8 @@ def deploy_plant(config, render_cfg=None, device="cpu", dtype=torch.float32) -> 
 def train_on_rendered(robot_cfg, camera_cfg, plant_cfg, model, seeds: Sequence[int], n_train: int, n_test: int,
                       n_looks_per_test: int, device="cpu", dtype=torch.float32, progress: bool = False):
     """`python -m vmc_torch.train plant=rendered`'s work: the rendered plant, its cost in renders
-    and seconds printed before training starts (a lower bound: learners that re-observe moved
-    centres look more often), then train_rendered. n_looks_per_test: looks per isolated target
+    and seconds printed before training starts (an estimate: looks per step differ by learner),
+    then train_rendered. n_looks_per_test: looks per isolated target
     of the evaluation that follows (criteria x (1 + fine steps)).
     -> (RenderedPlant, pipeline.Trained, info dict for results.json)."""
     import sys
@@ -701,7 +722,9 @@ def train_on_rendered(robot_cfg, camera_cfg, plant_cfg, model, seeds: Sequence[i
     plant = RenderedPlant.build(robot_cfg, camera_cfg, plant_cfg, plant_cfg.get("render"), device=device, dtype=dtype)
     rate = renders_per_second(plant)
     S = len(seeds)
-    looks = {"data": int(S * n_train * 1.25), "steps": 2 * S * n_train, "evaluation": n_test * (2 + S * n_looks_per_test)}
+    per_step = 4 if model.get("name") == "sc" else 2  # looks a step makes (sc: two moves, re-observed centres)
+    looks = {"data": int(S * n_train * 1.1), "steps": per_step * S * n_train,
+             "evaluation": n_test * (2 + S * n_looks_per_test)}
     renders = 2 * sum(looks.values())
     print(f"plant=rendered: about {renders:,} renders ({', '.join(f'{k} {2 * v:,}' for k, v in looks.items())}) "
           f"at {rate:.0f} renders/s measured here: about {renders / rate:,.0f} s before anything else",
