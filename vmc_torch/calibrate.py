@@ -17,7 +17,10 @@ Hydra run directory (default `outputs/calibrate/<date_time>`):
 round_px=true seed=0 out=DIR]` writes synthetic points files from the configured plant (default:
 the PowerCube and conf/camera/default.yaml): `<camera>.csv` and `<camera>_check.csv` per camera
 (left.csv, right.csv, left_check.csv, right_check.csv) and `rig_true.yaml` (the true rig,
-explicit form), into `out` (default: the run directory).
+explicit form), into `out` (default: the run directory). With `rendered=true
+[led_offset=[0,0,0.03]]` the points are rendered detections instead (vmc_torch.render, the [sim]
+extra): the LED's measured centroids in pybullet's images of both cameras, world coordinates from
+pybullet's link state; noise_px and round_px do not apply.
 """
 from __future__ import annotations
 
@@ -44,12 +47,20 @@ def _run_dir() -> Path:
 def make_data(cfg) -> None:
     from .plant import Plant, SensorNoise
 
-    plant = Plant.from_config(OmegaConf.to_container(cfg.robot), OmegaConf.to_container(cfg.camera),
-                              {}, dtype=torch.float64)
-    noise = SensorNoise(float(cfg.noise_px), bool(cfg.round_px))
+    robot, camera = OmegaConf.to_container(cfg.robot), OmegaConf.to_container(cfg.camera)
     g = torch.Generator().manual_seed(int(cfg.seed))
-    xw, uv = make_calibration_data(plant, cfg.n_points, g, noise=noise)
-    held = make_calibration_data(plant, cfg.n_check, g, noise=noise) if cfg.n_check > 0 else None
+    if cfg.rendered:  # the LED's centroids measured in pybullet's images (vmc_torch.render; no added noise)
+        from .render import RenderedPlant, calibration_detections
+
+        plant = RenderedPlant.build(robot, camera, {}, dtype=torch.float64, led_offset=list(cfg.led_offset))
+        noise = SensorNoise(0.0, False)
+        xw, uv = calibration_detections(plant, cfg.n_points, g)
+        held = calibration_detections(plant, cfg.n_check, g) if cfg.n_check > 0 else None
+    else:
+        plant = Plant.from_config(robot, camera, {}, dtype=torch.float64)
+        noise = SensorNoise(float(cfg.noise_px), bool(cfg.round_px))
+        xw, uv = make_calibration_data(plant, cfg.n_points, g, noise=noise)
+        held = make_calibration_data(plant, cfg.n_check, g, noise=noise) if cfg.n_check > 0 else None
     out = Path(cfg.out) if cfg.out else _run_dir()
     try:
         out.mkdir(parents=True, exist_ok=True)

@@ -350,6 +350,8 @@ class CalibrateApp:
     n_check: int = 100  # make_data: held-out points per camera (0: none)
     noise_px: float = 0.3  # make_data: Gaussian centroid noise, px
     round_px: bool = True  # make_data: round to whole pixels
+    rendered: bool = False  # make_data: detections in pybullet's images (vmc_torch.render) instead of projections
+    led_offset: List[float] = field(default_factory=lambda: [0.0, 0.0, 0.03])  # make_data rendered: the LED (m, end link frame)
     seed: int = 0
     out: Optional[str] = None  # make_data: output folder (default: the run directory)
 

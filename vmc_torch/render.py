@@ -733,3 +733,23 @@ def train_on_rendered(robot_cfg, camera_cfg, plant_cfg, model, seeds: Sequence[i
     info["estimated_renders"] = renders
     return plant, run, info
 
+
+
+def calibration_detections(plant: RenderedPlant, n: int, generator: Optional[torch.Generator] = None):
+    """Calibration points from rendered images: the arm carries its LED to random configurations
+    the analytic rig sees (anywhere, not only in the box, as calibration.make_calibration_data),
+    both cameras are rendered, and the n whose LED is seen in both are kept. -> xw [n, 3] m (the
+    LED's position from pybullet's link state: an exact external measurement), uv [2, n, 2] px (the
+    measured centroids, camera k in uv[k]), float64."""
+    if isinstance(n, bool) or int(n) != n or n < 1:
+        raise ConfigError(f"calibration_detections needs n >= 1 points, got {n}")
+    xs, us, need = [], [], int(n)
+    while need > 0:  # rendered in batches: unseen draws skipped
+        theta, _ = plant.model.sample_where(need + need // 4 + 4, plant.model.rig.visible, generator,
+                                            what="puts the LED in both images", caller="calibration_detections")
+        u, x, seen = plant.look(theta.to(torch.float64))
+        xs.append(x[seen].to(torch.float64))
+        us.append(u[seen].to(torch.float64))
+        need -= int(seen.sum())
+    xw, u = torch.cat(xs)[:int(n)], torch.cat(us)[:int(n)]
+    return xw, torch.stack([u[:, :2], u[:, 2:]])
