@@ -125,6 +125,150 @@ def test_laps_repeat_the_configuration(small):
     assert r["max_joint_step_rad"] <= SEVEN_DEG
 
 
+# ---------------------------------------------------------------- paths that force the start branch and the limits
+def joint_arc(plant, fixed_deg, sweep_joint, sweep_deg, n=150):
+    """The hand's path while one joint sweeps sweep_deg (from, to) and the others hold fixed_deg:
+    [n, 3] m (float64)."""
+    th = torch.tensor(fixed_deg, dtype=torch.float64).deg2rad().repeat(n, 1)
+    th[:, sweep_joint] = torch.linspace(math.radians(sweep_deg[0]), math.radians(sweep_deg[1]), n, dtype=torch.float64)
+    return plant.to(dtype=torch.float64).position(th)
+
+
+def track_report(learner, plant, pts, criteria=("la", "ma", "mc"), **options):
+    out = track_path(learner, UnitPlant(plant), plant.project(pts.float()), pts, list(criteria), 1, True,
+                     TrackOptions(**options), closed=False)
+    return {c: (trajectory_report(e, th, ex, 1, pts, 1, False), th, ex) for c, (e, th, ex) in out.items()}
+
+
+def position_sigma3(plant, theta_rad):
+    """The third singular value of the hand's position Jacobian d x / d theta [.., 3, 6] (m/rad)
+    by central differences: 0 at a singular configuration."""
+    p64, eye = plant.to(dtype=torch.float64), torch.eye(6, dtype=torch.float64)
+    J = torch.stack([(p64.position(theta_rad + 1e-6 * eye[i]) - p64.position(theta_rad - 1e-6 * eye[i])) / 2e-6
+                     for i in range(6)], -1)
+    return torch.linalg.svdvals(J)[..., 2]
+
+
+def test_a_path_along_a_joint_limit_keeps_its_branch_and_the_limits(small):
+    """The hand's arc while joint 1 sweeps 60 -> 120 deg with the elbow (joint 4) at 118 deg, 2 deg
+    from its limit (Table II): tracked with every criterion without a joint step over 7 degrees, a
+    command outside the limits, a fresh coarse move or a missed point, at <= 0.5 mm."""
+    _, learner, plant = small
+    pts = joint_arc(plant, [0, 20, 0, 118, 0, 0], 0, (60, 120))
+    assert bool(plant.rig.visible(pts.float()).all()) and bool(plant.in_box(pts.float()).all())
+    for c, (r, theta, extra) in track_report(learner, plant, pts).items():
+        print(c, r["cartesian_mm"]["mean"], r["max_joint_step_rad"], r["start_branch"]["reason_per_seed"])
+        assert r["max_joint_step_rad"] <= SEVEN_DEG, (c, r["max_joint_step_rad"])
+        assert r["limit_violations"] == 0.0 and r["coarse_moves"] == 0 and r["recovered_points"] == 0, c
+        assert r["cartesian_mm"]["mean"] <= 0.5, (c, r["cartesian_mm"]["mean"])
+        lo, hi = plant.lower.double(), plant.upper.double()
+        assert bool(((theta >= lo - 1e-6) & (theta <= hi + 1e-6)).all()), c
+
+
+def test_a_path_through_a_near_singular_configuration(small):
+    """A straight segment through the hand position of a configuration whose position Jacobian is
+    nearly singular (sigma_3 = 0.027 m/rad, 10x below the box's median: the elbow folded at its
+    limit, the wrist aligned): the start branch's predicted path is conditioned within
+    start_cond_ratio of the best candidate's, and the arm follows the segment smoothly."""
+    _, learner, plant = small
+    singular = torch.tensor([141, 5, -89, 117, 55, 4], dtype=torch.float64).deg2rad()
+    assert float(position_sigma3(plant, singular)) < 0.03
+    x0 = plant.to(dtype=torch.float64).position(singular)  # [0.293, 0.415, 0.488] m
+    t = torch.linspace(0, 1, 120, dtype=torch.float64)[:, None]
+    pts = x0 + (t - 0.95) * torch.tensor([0.12, 0.0, 0.0], dtype=torch.float64)  # it passes x0 at 95 %
+    assert bool(plant.rig.visible(pts.float()).all()) and bool(plant.in_box(pts.float()).all())
+    opt = TrackOptions()
+    for c, (r, theta, extra) in track_report(learner, plant, pts).items():
+        sb = r["start_branch"]
+        print(c, r["cartesian_mm"]["mean"], r["max_joint_step_rad"], sb["predicted_cond_per_seed"], sb["reason_per_seed"])
+        assert r["max_joint_step_rad"] <= SEVEN_DEG and r["coarse_moves"] == 0, (c, r["max_joint_step_rad"])
+        assert r["cartesian_mm"]["mean"] <= 1.0, (c, r["cartesian_mm"]["mean"])
+        assert all(cond < 1e3 for cond in sb["predicted_cond_per_seed"]), sb
+        # the taken path is among the clear ones wherever one is clear
+        for reason, viable in zip(sb["reason_per_seed"], sb["viable_per_seed"]):
+            assert (viable > 0) == (not reason.startswith("no candidate")), (reason, viable)
+    assert opt.start == "predict" and not opt.branch_change  # the defaults this test is about
+
+
+class OneNeuron:
+    """A learnt model with one neuron and two sub-clusters (the tracking's view of a learner:
+    winner, its candidates theta^j + A^j (u - v^j)): both move joint i with image coordinate i
+    (i < 3), theta_i = theta^j_i + (u_i - v^j_i); candidate 0 has theta_1 = 0.75, candidate 1
+    theta_1 = -0.1 and theta_2 = 0.5."""
+
+    n_seeds, K, anchor = 1, 1.0, True
+
+    def __init__(self):
+        A = torch.zeros(1, 1, 2, 6, 4, dtype=torch.float64)
+        A[..., 0, 0] = A[..., 1, 1] = A[..., 2, 2] = 1.0  # joint i moves with image coordinate i (i < 3)
+        theta = torch.zeros(1, 1, 2, 6, dtype=torch.float64)
+        theta[0, 0, 0, 0], theta[0, 0, 1, 0], theta[0, 0, 1, 1] = 0.75, -0.1, 0.5
+        self.state = {"theta": theta, "A": A, "v": torch.zeros(1, 1, 2, 4, dtype=torch.float64),
+                      "count": torch.full((1, 1), 2)}
+
+    def winner_live(self, u):
+        return torch.zeros(u.shape[:-1], dtype=torch.long)
+
+    def gather_neuron(self, key, mu):
+        return self.state[key][0, mu]
+
+    def trained_only(self, mask, mu):
+        return mask
+
+    def limit_scaled(self, theta, offset):
+        return offset
+
+
+def test_a_path_only_one_candidate_can_follow_is_started_in_it():
+    """The image x1 goes 0 -> 0.4 (normalised): candidate 0 would take joint 1 from 0.75 to 1.15,
+    past its limit, candidate 1 from -0.1 to 0.3. The prediction stops candidate 0 at its limit
+    (room < 0.01) and leaves candidate 1 0.5 from every limit; the lazy arm, from beside candidate
+    0, would choose candidate 0 and is overruled (reason: a joint limit)."""
+    from vmc_torch.criteria import Candidates
+    from vmc_torch.tracking import START_REASONS, branch_candidates, predict_paths, start_choice
+
+    net, opt = OneNeuron(), TrackOptions()
+    u = torch.zeros(101, 4, dtype=torch.float64)
+    u[:, 0] = torch.linspace(0, 0.4, 101, dtype=torch.float64)
+    th, A, mask, _ = branch_candidates(net, u[0].expand(1, 1, -1))
+    big = torch.full((6,), 1.0, dtype=torch.float64)  # caps out of the way: the model's own steps
+    room, cond, lost = predict_paths(net, u, th[:, 0], False, opt, big, big, big)
+    assert float(room[0, 0]) < 0.01 and float(room[0, 1]) == pytest.approx(0.5, abs=1e-6)  # joint 2 at 0.5
+    assert not bool(lost.any()) and torch.allclose(cond, torch.ones_like(cond))  # A's singular values: 1, 1, 1
+    here = th[:, :, 0] + 0.01  # the arm beside candidate 0
+    c = Candidates(th, th, A, mask, torch.ones(1, 1, 2, dtype=torch.float64), here)
+    beta, reason, viable = start_choice(c, "la", room.unsqueeze(1), cond.unsqueeze(1), lost.unsqueeze(1), opt)
+    assert int(beta) == 1 and START_REASONS[int(reason)] == "the criterion's choice would reach a joint limit"
+    assert viable.tolist() == [[[False, True]]]
+    # the same path from x1 = 0.4 back to 0 keeps both clear: the lazy arm's own choice stands
+    room_b, cond_b, lost_b = predict_paths(net, u.flip(0), th[:, 0] - torch.tensor([0.4, 0, 0, 0, 0, 0], dtype=torch.float64),
+                                           False, opt, big, big, big)
+    beta, reason, _ = start_choice(c, "la", room_b.unsqueeze(1), cond_b.unsqueeze(1), lost_b.unsqueeze(1), opt)
+    assert int(beta) == 0 and int(reason) == 0
+
+
+def test_start_choice_hand_worked():
+    """Three candidates, the criterion (a fixed score) prefers 0, then 1, then 2."""
+    from vmc_torch.criteria import Candidates
+    from vmc_torch.tracking import start_choice
+
+    opt = TrackOptions(start_room_min=0.05, start_cond_ratio=1.5)
+    th = torch.zeros(1, 1, 3, 6)
+    c = Candidates(th, th, torch.zeros(1, 1, 3, 6, 4), torch.ones(1, 1, 3, dtype=torch.bool), torch.ones(1, 1, 3))
+    crit = lambda cand: torch.tensor([[[0.0, 1.0, 2.0]]])  # noqa: E731
+
+    def run(room, cond, lost=(False, False, False)):
+        t = lambda v: torch.tensor([[list(v)]])  # noqa: E731
+        beta, reason, _ = start_choice(c, crit, t(room).float(), t(cond).float(), t(lost), opt)
+        return int(beta), int(reason)
+
+    assert run((0.3, 0.3, 0.3), (10, 10, 10)) == (0, 0)  # the criterion's choice is clear
+    assert run((0.01, 0.3, 0.3), (10, 10, 10)) == (1, 1)  # 0 reaches a limit: the next clear one
+    assert run((0.3, 0.3, 0.3), (20, 10, 30)) == (1, 2)  # 0 nears a singular configuration (20 > 1.5 x 10)
+    assert run((0.3, 0.3, 0.3), (10, 10, 10), (True, False, False)) == (1, 3)  # 0 leaves the answers
+    assert run((0.01, 0.02, 0.03), (12, 11, 30)) == (1, 4)  # none clear: the best conditioned
+
+
 # ---------------------------------------------------------------- metrics
 def test_trajectory_metrics_on_a_known_configuration_path():
     P, S = 10, 2

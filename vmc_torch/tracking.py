@@ -8,31 +8,40 @@ Two modes, both sequential over the points and tensor ops over the batch B = cri
   (coarse move Eq. (27), or Eqs. (32)-(33) with the neighbourhood, then fine moves Eq. (28)) from
   where the arm was left, with the learner's own online learning (`adapt`).
 - ``track`` (sc's default): the network chooses the branch at the first point and supplies the
-  first guess; after that, a point near the arm starts from where the arm *is*:
+  first guess; after that, the arm servos from where it *is*, in that branch, to the end:
 
-    start  the criterion chooses among the winner's coarse outputs theta^j + A^j (u_t - v^j)
-           (sc: around each sub-cluster's image anchor, limit-aware; the criterion judges these
-           answers, not the centres), leaving out answers within `start_room` of a joint limit;
-           a coarse move there, J measured by one small move of each joint (`probe_start`), and
+    start  the path is known before the first move: each of the winner's coarse outputs
+           theta^j + A^j (u_0 - v^j) (sc: around each sub-cluster's image anchor, limit-aware)
+           is followed along the whole path in the learnt model alone (`predict_paths`: the
+           tracking move below with J = pinv3(A^k) of the nearest answer); the criterion chooses
+           among the candidates whose predicted path keeps `start_room_min` from every limit, is
+           conditioned within `start_cond_ratio` x the best candidate's and never leaves the
+           network's answers (start=predict; the metrics say which and why: START_REASONS);
+           a coarse move there, J measured by joint probes (`probe_start`), and
            `start_fine_steps` Newton moves: the arm is on the path.
     J      the image Jacobian du/dtheta [4, 6] of this path: refined by Broyden's secant update
-           from every move the arm makes (forward direction, so self-motion teaches it too), and
-           re-measured by joint probes every `probe_every` points (0: Broyden alone).
-    move 0 dtheta = A (u_t - v) + N pull + N back,  A = pinv3(J) weighted away from the limits
+           from the arm's moves, and re-measured by joint probes every `probe_every` points.
+    move   dtheta = A (u_t - v) + N pull + N back,  A = pinv3(J) weighted away from the limits
            (a joint within `margin` of a limit and heading for it counts less, 0 on it), N = the
            null space of J: a Newton step to the target plus self-motion that does not move the
-           image to first order: `pull` (gain, capped at `pull_max_rad` per joint) towards the
+           image to first order: `pull` (capped at `pull_max_rad` per joint) towards the
            configuration the path started in (reference=start: a fixed potential, so the
-           configuration is a function of the position and closed paths close; reference=network:
-           the network's coarse output in the arm's branch, found from answer to answer along the
-           path), and `back` inside `margin` of the limits. The whole move is capped at
-           `step_max_rad` per joint and kept inside the limits.
+           configuration is a function of the position and closed paths close), and `back`
+           (capped at `back_max_rad`) inside `margin` of the limits, before one is reached. The
+           whole move is capped at `step_max_rad` per joint and kept inside the limits.
     fine   dtheta = A (u_t - v), `fine_steps` times (Eq. (28) with the path's J); online learning
            applies Eq. (26) to the sub-cluster the arm is in from the first fine move.
-
-  A target farther than `far_px` from where the arm is seen (a jump in the path, or a point the
-  arm could not follow) takes the network's coarse move by the criterion instead (the branch is
-  chosen anew), and J restarts from the network's A.
+    miss   a target farther than `far_px` from where the arm is seen is servoed back to in the
+           same branch: J probed, then up to `recover_steps` trust-region Newton moves (counted:
+           recovered_points). Only with branch_change=true does a point still missed take the
+           network's coarse move by the criterion (a new branch; counted: coarse_moves).
+    noise  on a sensor with noise (`noise_px`, by default the plant's own, whole-pixel rounding
+           included) where the arm is seen is a fixed-gain estimate (`filter_gain`: it moves with
+           the commanded joints by J dtheta, then takes that share of each look's innovation),
+           probes move each joint `noisy_probe_step` both ways (central differences, large
+           against the noise) and J moves `noisy_probe_blend` of the way to each; Broyden learns
+           only from displacements `secant_snr` look errors long whose innovation the noise does
+           not explain (`reject_snr`); online learning weighs a fine move by its signal to noise.
 
 The learner only commands joint angles and reads pixels: no model Jacobian.
 """
@@ -72,6 +81,7 @@ class TrackOptions:
     start_fine_steps: int = 5  # track: fine moves that bring the arm onto the path at its first point
     probe_every: int = 4  # track: measure J by joint probes every this many points too (0: never; 6 moves each)
     probe_start: bool = True  # track: measure J once at the first point (6 small joint moves) instead of the network's A
+    back_max_rad: float = 0.03  # track: the largest joint change one move back inside `margin` may make (rad): a path that starts on a limit leaves it gradually
     step_max_rad: float = 0.1  # track: the largest joint change one tracking move may make (rad)
     start: str = "predict"  # track: the start branch: predict (among candidates whose predicted joint path stays clear, see predict_paths) | chain (whose chain of nearest answers never jumps) | criterion (the criterion alone)
     start_room_min: float = 0.05  # track, start=predict: a predicted path must keep this far (normalised) from every joint limit
@@ -114,7 +124,7 @@ class TrackOptions:
         if self.start_fine_steps < 0:
             raise ConfigError(f"tracking.start_fine_steps must be >= 0, got {self.start_fine_steps}")
         for name in ("far_px", "pull", "pull_max_rad", "sigma", "margin", "follow_rate", "branch_radius", "rehearse_jump",
-                     "step_max_rad", "secant_min", "start_room_min", "start_cond_ratio", "secant_snr", "reject_snr"):
+                     "step_max_rad", "back_max_rad", "secant_min", "start_room_min", "start_cond_ratio", "secant_snr", "reject_snr"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0) or (name == "sigma" and v == 0):
                 raise ConfigError(f"tracking.{name} must be a finite number {'> 0' if name == 'sigma' else '>= 0'}, got {v}")
@@ -268,12 +278,27 @@ def _capped(step: torch.Tensor, cap: torch.Tensor) -> torch.Tensor:
     return step * (cap / step.abs().clamp_min(1e-12)).amin(dim=-1, keepdim=True).clamp(max=1.0)
 
 
-def _newton_step(J: torch.Tensor, theta: torch.Tensor, du: torch.Tensor, margin: float):
+def _rank3(M: torch.Tensor, rtol: float = 1e-6):
+    """One SVD of M [.., a, b] truncated to rank 3 as `position_pinv` does: -> (pinv3(M) [.., b, a],
+    M's rank-3 part [.., a, b], the projectors onto its column space [.., a, a] and row space
+    [.., b, b], the largest singular values [.., 3])."""
+    U, sv, Vh = torch.linalg.svd(M, full_matrices=False)
+    keep = ((torch.arange(sv.shape[-1], device=M.device) < 3) & (sv > rtol * sv[..., :1])).to(M.dtype)
+    inv = keep / sv.clamp_min(torch.finfo(M.dtype).tiny)
+    V = Vh.transpose(-1, -2)
+    Uk, Vk = U * keep.unsqueeze(-2), V * keep.unsqueeze(-2)
+    pinv = V @ (inv.unsqueeze(-1) * U.transpose(-1, -2))
+    part = U @ ((sv * keep).unsqueeze(-1) * Vh)
+    return pinv, part, Uk @ Uk.transpose(-1, -2), Vk @ Vk.transpose(-1, -2), sv[..., :3]
+
+
+def _newton_step(J: torch.Tensor, theta: torch.Tensor, du: torch.Tensor, margin: float, pinv: Optional[torch.Tensor] = None):
     """The joint step for an image error du with J [.., 4, 6], weighted away from the limits
     (joint-limit weighted least norm, after Chan & Dubey 1995): a joint within `margin` of a limit
     and heading for it has its column of J scaled by its distance to the limit / margin (0 on the
-    limit: taken out), so the others make up for it. -> (step [.., 6], A [.., 6, 4], J used)."""
-    step = mat_vec(position_pinv(J), du)
+    limit: taken out), so the others make up for it. pinv: pinv3(J) if known.
+    -> (step [.., 6], A [.., 6, 4], J used)."""
+    step = mat_vec(position_pinv(J) if pinv is None else pinv, du)
     room = ((1 - theta.abs()) / max(margin, 1e-6)).clamp(0.0, 1.0)
     heading = (theta * step) > 0
     w = torch.where(heading, room, torch.ones_like(room)).clamp_min(0.0)
@@ -337,7 +362,7 @@ START_REASONS = ("the criterion's choice: its predicted path stays clear",
 
 @torch.no_grad()
 def predict_paths(learner, u_all: torch.Tensor, start: torch.Tensor, closed: bool, opt: "TrackOptions",
-                  pull_max: torch.Tensor, step_max: torch.Tensor, trace: Optional[list] = None):
+                  pull_max: torch.Tensor, step_max: torch.Tensor, back_max: torch.Tensor, trace: Optional[list] = None):
     """The joint path each start candidate would follow, predicted by the learnt model alone (no
     robot move): the tracking move of `_track_loop` from each coarse output start [S, C, 6] of the
     first target, where the arm's image is what the network's nearest answer theta^k(u_p) and its
@@ -360,21 +385,22 @@ def predict_paths(learner, u_all: torch.Tensor, start: torch.Tensor, closed: boo
         d_min, k = d.min(dim=-1)
         ans = torch.gather(th[:, 0], 1, k.unsqueeze(-1).expand(S, C, n))  # [S, C, 6]
         Ak = torch.gather(A[:, 0], 1, k[..., None, None].expand(S, C, n, A.shape[-1]))  # [S, C, 6, 4]
-        J = position_pinv(Ak)  # [S, C, 4, 6]: du/dtheta
+        # one SVD of A: J = pinv3(A) [S, C, 4, 6] (du/dtheta), pinv3(J) = A's rank-3 part, and
+        # J's null space (self-motion) = the complement of A's column space
+        J, A3, P_col, _, sv = _rank3(Ak)
         # the path's own step, and a share of the way onto the answer where one is near (the
         # answer's linearisation holds there): the prediction does not drift off the path
         near = (d_min < PREDICT_NEAR).unsqueeze(-1)
         du = u_all[p] - u_all[prev] + PREDICT_GAIN * near * mat_vec(J, ans - cur)
-        step, _, _ = _newton_step(J, cur, du, opt.margin)
-        N = eye - position_pinv(J) @ J
+        step, _, _ = _newton_step(J, cur, du, opt.margin, A3)
+        N = eye - P_col
         pull = _capped(opt.pull * mat_vec(N, home - cur), pull_max)
-        back = mat_vec(N, cur.clamp(-1 + opt.margin, 1 - opt.margin) - cur)
+        back = _capped(mat_vec(N, cur.clamp(-1 + opt.margin, 1 - opt.margin) - cur), back_max)
         cur = cur + _limited(cur, _capped(step + pull + back, step_max))
         if trace is not None:  # (the predicted configurations [S, C, 6], point by point)
             trace.append(cur)
         room = torch.minimum(room, (1 - cur.abs()).amin(-1))
-        sv = torch.linalg.svdvals(J)
-        cond = torch.maximum(cond, sv[..., 0] / sv[..., 2].clamp_min(1e-12))
+        cond = torch.maximum(cond, sv[..., 0] / sv[..., 2].clamp_min(1e-12))  # J's sigma_1 / sigma_3 = A's
         lost = lost | (d_min > opt.branch_radius * K)
     return room, cond, lost
 
@@ -453,6 +479,7 @@ def _track_loop(net, learner, uplant, u_all, u_px, x_ref, crit, theta, fine_step
     eye = torch.eye(n, device=dev, dtype=dt)
     pull_max = (opt.pull_max_rad / norm.theta_half.to(device=dev, dtype=dt))  # [6] unit
     step_max = (opt.step_max_rad / norm.theta_half.to(device=dev, dtype=dt))  # [6] unit
+    back_max = (opt.back_max_rad / norm.theta_half.to(device=dev, dtype=dt))  # [6] unit
     eta_a = float(net.schedules.pairs["eta_a"][1]) if online else 0.0
     K = float(getattr(net, "K", 1.0))
     sigma = sensor_sigma_px(uplant.plant, opt.noise_px)  # px per coordinate
@@ -477,7 +504,7 @@ def _track_loop(net, learner, uplant, u_all, u_px, x_ref, crit, theta, fine_step
             c = Candidates(th_all, th_all, A_all, mask, cond_now, theta)  # the criterion judges these answers
             if opt.start == "predict":
                 th_s, _, mask_s, _ = branch_candidates(learner, u_all[0].expand(S, 1, -1))
-                room, cond_p, lost = predict_paths(learner, u_all, th_s[:, 0], closed, opt, pull_max, step_max)
+                room, cond_p, lost = predict_paths(learner, u_all, th_s[:, 0], closed, opt, pull_max, step_max, back_max)
                 rep = lambda t: t.unsqueeze(1).repeat(B // S, 1, 1)  # [S, C] -> [B, 1, C] criterion-major
                 beta, reason, viable = start_choice(c, crit, rep(room), rep(cond_p), rep(lost), opt)
                 start_info = {"candidate": beta[:, 0], "reason": reason[:, 0], "n_candidates": mask.sum(-1)[:, 0],
@@ -531,8 +558,9 @@ def _track_loop(net, learner, uplant, u_all, u_px, x_ref, crit, theta, fine_step
             moves = moves + m
         jump = miss & opt.branch_change  # still off after the servo, and allowed: a fresh coarse move
         th_crit, A_crit = net.query(u, crit, theta) if opt.branch_change else (theta, None)
-        step, A, Jw = _newton_step(J, theta, u - v_hat, opt.margin)  # [B, 1, 6], [B, 1, 6, 4]
-        N = eye - position_pinv(J) @ J  # J's null space: self-motion
+        J_pinv, _, _, P_row, _ = _rank3(J)
+        step, A, Jw = _newton_step(J, theta, u - v_hat, opt.margin, J_pinv)  # [B, 1, 6], [B, 1, 6, 4]
+        N = eye - P_row  # J's null space: self-motion
         # the pull's target: the configuration the path started in (reference=start, a fixed
         # potential: the configuration is a function of the position and closed paths close) or
         # the branch's coarse output (reference=network), kept `margin` inside the limits; and,
@@ -546,7 +574,7 @@ def _track_loop(net, learner, uplant, u_all, u_px, x_ref, crit, theta, fine_step
             ref = _branch_answer(net, u, theta)
         ref = ref.clamp(-1 + opt.margin, 1 - opt.margin)
         pull = _capped(opt.pull * mat_vec(N, ref - theta), pull_max)
-        back = mat_vec(N, theta.clamp(-1 + opt.margin, 1 - opt.margin) - theta)
+        back = _capped(mat_vec(N, theta.clamp(-1 + opt.margin, 1 - opt.margin) - theta), back_max)
         step = _limited(theta, _capped(step + pull + back, step_max))
         target = torch.where(jump.unsqueeze(-1), th_crit, theta + step)
         if opt.branch_change:
