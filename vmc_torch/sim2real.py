@@ -57,6 +57,7 @@ class Settings:
     max_fine: int = 30  # cap on fine steps when counting steps to 1 px
     threshold_px: float = 1.0
     n_path: int = 200  # points along the circle and the line
+    tracking: str = "track"  # the circle and the line: track (vmc_torch.tracking's tracking mode; sc) | reach (a reach per point, the paper's protocol)
     n_calib: int = 300  # calibration points (LED positions)
     calib_world: str = "model"  # world coordinates of the calibration: the arm model's FK, or "true"
     plant_seed: int = 1234  # seed of the true plant's imperfections
@@ -75,6 +76,8 @@ class Settings:
             raise ConfigError(f"trials must be counts >= 0, got {list(self.trials)}")
         if not self.modes or any(m not in MODES for m in self.modes):
             raise ConfigError(f"modes take {' and/or '.join(MODES)}, got {list(self.modes)}")
+        if self.tracking not in ("track", "reach"):
+            raise ConfigError(f"tracking must be 'track' or 'reach', got {self.tracking!r}")
         if self.calib_world not in ("model", "true"):
             raise ConfigError(f"calib_world must be 'model' or 'true', got {self.calib_world!r}")
 
@@ -121,9 +124,12 @@ def deployment_tasks(true: Plant, n_targets: int, n_path: int, seed: int):
 
 
 def deployment_metrics(learner, uplant: UnitPlant, targets, paths, criterion: str, max_fine: int,
-                       threshold_px: float, noise_seed: int) -> Dict[str, float]:
+                       threshold_px: float, noise_seed: int, tracking: str = "track") -> Dict[str, float]:
     """Reach the targets (coarse + max_fine fine steps) and track the paths on uplant's plant ->
-    the deployment figures (means over seeds and targets)."""
+    the deployment figures (means over seeds and targets). tracking: the paths in sc's tracking
+    mode (vmc_torch.tracking, its defaults), or "reach" (a reach per point, the paper's protocol)."""
+    from .tracking import TrackOptions, track_path
+
     norm, true = uplant.norm, uplant.plant
     noisy = UnitPlant(true, limiter=uplant.limiter, generator=torch.Generator().manual_seed(noise_seed),
                       normaliser=norm)
@@ -149,7 +155,14 @@ def deployment_metrics(learner, uplant: UnitPlant, targets, paths, criterion: st
            "reach_1px_frac": float(reached.to(torch.float64).mean()),
            "moves_mean": float(e["robot_moves"].mean())}
     for name, pts in paths.items():
-        te, _ = pipeline.track(learner, noisy, pts, criterion, 1, False, False, 1.0)
+        if tracking == "track" and learner.name == "sc":
+            x = pts.to(device=true.device, dtype=true.dtype)
+            te, th, extra = next(iter(track_path(learner, noisy, true.project(x), x, [criterion], 1, False, TrackOptions(),
+                                                 closed=name == "circle").values()))
+            out[f"{name}_px_true"] = float(extra["pixel_true"].mean())  # noise-free: where the arm really is
+            out[f"{name}_max_joint_step_rad"] = float((th[:, 1:] - th[:, :-1]).abs().max())
+        else:
+            te, _ = pipeline.track(learner, noisy, pts, criterion, 1, False, False, 1.0)
         px = te["pixel"][1]  # [S, P] seen px after the one fine step
         out[f"{name}_px"] = float(px.mean())
         out[f"{name}_px_from2"] = float(px[:, 1:].mean())  # without the first point (from theta = 0)
@@ -225,7 +238,7 @@ def sim2real(settings: Settings = Settings(), dtype=torch.float32, log=print, co
                 rows[mode].append(dict(rows[s.modes[0]][0]))
                 continue
             r = deployment_metrics(learner, uplant, targets, paths, s.criterion, s.max_fine, s.threshold_px,
-                                   30_000 + s.seed)
+                                   30_000 + s.seed, s.tracking)
             rows[mode].append({"trials": n, **r})
             log(f"{mode} N={n}: coarse {r['coarse_px']:.1f} px, 1 fine {r['fine1_px']:.2f} px, steps to 1 px "
                 f"{r['steps_1px_mean_capped']:.1f} ({100 * r['reach_1px_frac']:.0f} %), circle {r['circle_px']:.2f} px, "
@@ -296,7 +309,9 @@ def report_markdown(result: Dict) -> str:
           f"over the targets that got there, and `capped` = mean over all, the others counted as {args.max_fine}. Circle (Eq. 35) and line (Eq. 34): {args.n_path} points each, projected through the "
           "true cameras (so specified on the image plane), tracked in order with one fine step per point, lazy arm "
           "from the zero configuration; mean seen px after the fine step (in brackets: without the first point, "
-          "which starts from theta = 0). Online trials: one reach (coarse + 1 fine) to a random target (lazy arm, "
+          f"which starts from theta = 0); paths tracked in **{getattr(args, 'tracking', 'reach')}** mode"
+          + (" (vmc_torch.tracking: one move and one fine move a point, joint probes every 4 points)"
+             if getattr(args, "tracking", "reach") == "track" else " (a full reach per point)") + ". Online trials: one reach (coarse + 1 fine) to a random target (lazy arm, "
           "from where the last trial ended), then the online rule; counts are cumulative; evaluation itself does not learn.", "",
           "Online rules: **adapt** = `learner.adapt` only (the library's online learning, Eq. 26 on the chosen "
           "sub-cluster's Jacobian); **anchor** = `learner.adapt` with `online_anchor_eta` > 0 (the coarse "
@@ -311,6 +326,11 @@ def report_markdown(result: Dict) -> str:
                      f"{fmt(r['fine1_mm'])} | {fmt(r['steps_1px_median'], 0)} / {fmt(r['steps_1px_mean'])} / {fmt(r['steps_1px_mean_capped'])} | "
                      f"{100 * r['reach_1px_frac']:.0f} % | {fmt(r['circle_px'])} ({fmt(r['circle_px_from2'])}) | "
                      f"{fmt(r['line_px'])} ({fmt(r['line_px_from2'])}) |")
+        if rows and rows[0][1].get("circle_px_true") is not None:  # tracking mode: where the arm really is
+            L += ["", "Noise-free px on the true arm (circle / line) and the largest joint step between points (rad), by "
+                  "trial count: " + "; ".join(f"{n}: {fmt(r['circle_px_true'], 2)} / {fmt(r['line_px_true'], 2)} px, "
+                                               f"{fmt(r['circle_max_joint_step_rad'], 3)} / {fmt(r['line_max_joint_step_rad'], 3)} rad"
+                                               for n, r in rows) + "."]
         L.append("")
     first = next(iter(results.values()))[0]
     n0 = first[0]
