@@ -16,7 +16,7 @@ from .errors import ConfigError
 @dataclass
 class RobotConf:
     urdf: str = "powercube.urdf"  # a path, or a file shipped in urdf/
-    end_link: str = "tool"
+    end_link: str = "tool"  # the chain's last link (the end effector)
     learned_joints: Optional[List[str]] = None  # default: joints 1-6 of a 7-joint arm, else all
 
 
@@ -55,10 +55,10 @@ class PlantApp:
     robot: RobotConf = field(default_factory=RobotConf)
     camera: CameraConf = field(default_factory=CameraConf)
     plant: PlantConf = field(default_factory=PlantConf)
-    device: str = "cpu"
-    dtype: str = "float32"
-    seed: int = 0
-    n_draws: int = 200_000
+    device: str = "cpu"  # cpu | cuda
+    dtype: str = "float32"  # float32 | float64
+    seed: int = 0  # the workspace sampler's seed
+    n_draws: int = 200_000  # uniform joint draws that measure the workspace fraction
 
 
 def model_schemas() -> Dict[str, type]:
@@ -96,7 +96,7 @@ class EvalConf:
     n_test: int = 20_000  # §5.3.1
     fine_steps: int = 5  # fine movements after the coarse one, Eq. (28)
     report_step: int = 1  # the step results.json headlines (Table III: coarse + one fine)
-    criteria: List[str] = field(default_factory=lambda: ["la", "ma", "mc"])
+    criteria: List[str] = field(default_factory=lambda: ["la", "ma", "mc"])  # redundancy criteria: la (Eq. 29) | ma (Eq. 30) | mc (Eq. 31)
     seed: int = 12345  # test targets are the same for every training seed
     chunk: int = 8192  # targets x seeds per batch
     compile: str = "false"  # each chunk's reach through torch.compile: true | false | auto (= false: a graph per criterion and chunk shape, minutes each on this CPU with a cold cache; README speed)
@@ -105,9 +105,9 @@ class EvalConf:
 @dataclass
 class LogConf:
     every: int = 500  # steps between TensorBoard points
-    tensorboard: bool = True
-    figures: bool = True
-    progress: bool = True
+    tensorboard: bool = True  # TensorBoard events under tb/seed_<k>/
+    figures: bool = True  # figures in TensorBoard and figures/
+    progress: bool = True  # a progress bar while training
 
 
 @dataclass
@@ -129,10 +129,10 @@ class TrainApp:
     data: DataConf = field(default_factory=DataConf)
     eval: EvalConf = field(default_factory=EvalConf)
     log: LogConf = field(default_factory=LogConf)
-    n_seeds: int = 1
-    seed: int = 0
-    device: str = "cpu"
-    dtype: str = "float32"
+    n_seeds: int = 1  # networks trained, seeds seed .. seed + n_seeds - 1
+    seed: int = 0  # the first seed (initial conditions and data streams)
+    device: str = "cpu"  # cpu | cuda
+    dtype: str = "float32"  # float32 | float64
     threads: int = 0  # torch CPU threads; 0 = auto: 1 for up to 2 seeds (small tensors), all cores for more
     compile: str = "auto"  # the training step through torch.compile: true | false | auto (on for runs long enough to repay compiling, README speed)
     seeds_per_batch: int = 0  # seeds trained in one pass (the partition, so every network, depends on this and n_seeds only); 0 = 10; a GPU: all
@@ -181,11 +181,11 @@ ImperfectConf = imperfect_schema()
 class EvaluateApp:
     """`python -m vmc_torch.evaluate checkpoint=PATH task=...`."""
 
-    checkpoint: str = MISSING
+    checkpoint: str = MISSING  # a training run's checkpoint.safetensors
     task: TaskConf = field(default_factory=TaskConf)
     criterion: Optional[str] = None  # la | ma | mc; default: every criterion the run was evaluated with
-    fine_steps: int = 5
-    report_step: int = 1
+    fine_steps: int = 5  # fine movements after the coarse one, Eq. (28)
+    report_step: int = 1  # the step results.json headlines (Table III: coarse + one fine)
     online: bool = False  # keep learning while solving (§5.3.2)
     neighbourhood: bool = True  # trajectories: Eqs. (32)-(33) over similar sub-clusters (§4.5)
     sigma: float = 1.0  # h_gamma spread of Eq. (33), lattice units
@@ -193,11 +193,11 @@ class EvaluateApp:
     reach: ReachConf = field(default_factory=ReachConf)  # the learner's test-time options (None: as trained)
     tracking: TrackConf = field(default_factory=TrackConf)  # trajectories (vmc_torch.tracking)
     figures: bool = True  # trajectories: figures/ in the run directory
-    n_test: int = 20_000
-    seed: int = 12345
-    chunk: int = 8192
-    device: str = "cpu"
-    dtype: str = "float32"
+    n_test: int = 20_000  # isolated targets
+    seed: int = 12345  # test targets' seed (the same targets for every network)
+    chunk: int = 8192  # targets x seeds per batch
+    device: str = "cpu"  # cpu | cuda
+    dtype: str = "float32"  # float32 | float64
     threads: int = 1  # torch CPU threads
     seeds_per_batch: int = 0  # isolated task: seeds that reach in one pass (as training's); 0 = 10; a GPU: all
     workers: int = 0  # isolated task on a CPU: processes that run batches of seeds at once (no effect on any number); 0 = auto
