@@ -341,18 +341,18 @@ class CalibrateApp:
     width: int = 320  # px
     height: int = 240  # px
     dx: float = 0.01  # mm per sensor element
-    dy: float = 0.01
+    dy: float = 0.01  # mm per sensor element (rows)
     cx: Optional[float] = None  # px; image centre for the linear stage (default width / 2)
-    cy: Optional[float] = None
+    cy: Optional[float] = None  # px (default height / 2)
     iters: int = 50  # Levenberg-Marquardt iterations
-    make_data: bool = False
+    make_data: bool = False  # write synthetic points files from the configured plant instead of calibrating
     n_points: int = 100  # make_data: training points per camera
     n_check: int = 100  # make_data: held-out points per camera (0: none)
     noise_px: float = 0.3  # make_data: Gaussian centroid noise, px
     round_px: bool = True  # make_data: round to whole pixels
     rendered: bool = False  # make_data: detections in pybullet's images (vmc_torch.render) instead of projections
     led_offset: List[float] = field(default_factory=lambda: [0.0, 0.0, 0.03])  # make_data rendered: the LED (m, end link frame)
-    seed: int = 0
+    seed: int = 0  # make_data: the configurations' and the noise's seed
     out: Optional[str] = None  # make_data: output folder (default: the run directory)
 
 

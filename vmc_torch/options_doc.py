@@ -140,12 +140,14 @@ def sections() -> List[Tuple[str, str, type, str, Optional[str], tuple]]:
                     ("`train`: `data.*`", "", "DataConf", "data."),
                     ("`train`: `eval.*`", "", "EvalConf", "eval."),
                     ("`train`: `log.*`", "", "LogConf", "log."),
+                    ("`train`: `checkpoint.*`", "", "CheckpointConf", "checkpoint."),
                     ("`python -m vmc_torch.evaluate`", "`EvaluateApp` in `vmc_torch/config.py`; `reach.<option>`: "
                      "the test-time options above.", "EvaluateApp", ""),
                     ("`evaluate`: `task.*`", "", "TaskConf", "task."),
                     ("every entry point: `robot.*`", "", "RobotConf", "robot."),
                     ("every entry point: `plant.*`", "", "PlantConf", "plant."),
-                    ("`python -m vmc_torch.plant`", "", "PlantApp", "")]
+                    ("`python -m vmc_torch.plant`", "", "PlantApp", ""),
+                    ("`python -m vmc_torch.calibrate`", "`CalibrateApp` in `vmc_torch/config.py`.", "CalibrateApp", "")]
     for heading, note, cls_name, prefix in app_sections:
         cls = getattr(config, cls_name, None)
         if cls is not None:
