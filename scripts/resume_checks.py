@@ -4,6 +4,7 @@
   python scripts/resume_checks.py kill9   --kills 20 --n-train 4000 --out DIR    # (2) kill -9 at random moments
   python scripts/resume_checks.py preempt --n-train 20000 --out DIR              # (3) submitit_local requeue
   python scripts/resume_checks.py cost    --n-seeds 4 --n-train 50000 --out DIR  # (4) checkpointing's cost
+  python scripts/resume_checks.py compiled --model ksom --n-train 2000 --out DIR  # compile=true, in process
 
 Each prints a Markdown block (command, numbers, load) for the results page; every run is
 `python -m vmc_torch.train` as a user types it (compile=false, log.figures=false).
@@ -30,8 +31,10 @@ def base_args(a) -> list:
             "compile=false", "log.figures=false", "log.progress=false", f"seed={a.seed}"]
 
 
-def start(args, run_dir: Path, **kw):
-    return subprocess.Popen([sys.executable, "-m", "vmc_torch.train", *args, f"hydra.run.dir={run_dir}"],
+def start(args, run_dir, **kw):
+    """The train command (run_dir None: Hydra's own, e.g. resume= gives it)."""
+    where = [f"hydra.run.dir={run_dir}"] if run_dir is not None else []
+    return subprocess.Popen([sys.executable, "-m", "vmc_torch.train", *args, *where],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True, **kw)
 
 
@@ -95,7 +98,7 @@ def cmd_sigint(a) -> None:
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate()
     line = err.strip().splitlines()[-1] if err.strip() else ""
-    again = start(args + [f"resume={cut}"], out / "unused")
+    again = start(args + [f"resume={cut}"], None)  # continues in cut
     finish(again, "resumed run")
     same = same_tensors(cut / "checkpoint.safetensors", whole / "checkpoint.safetensors")
     same_results = results_without_timing(cut) == results_without_timing(whole)
@@ -257,9 +260,58 @@ def cmd_cost(a) -> None:
     print("loads after each run: " + "; ".join(loads))
 
 
+# ------------------------------------------------------------------------------------ compiled
+class StopAfter:
+    """A stop flag that reads 0 for k - 1 reads, then SIGINT (the stop callback reads it once a step)."""
+
+    def __init__(self, k: int):
+        self.k, self.reads = k, 0
+
+    @property
+    def value(self):
+        self.reads += 1
+        return int(signal.SIGINT) if self.reads >= self.k else 0
+
+
+def cmd_compiled(a) -> None:
+    """The library with compile=true: a stop at a random step and the resume, vs one compiled fit."""
+    import torch
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from vmc_torch import config as _  # noqa: F401  (registers the schemas)
+    from vmc_torch import pipeline, resume
+    from vmc_torch.paths import conf_dir
+
+    torch.set_num_threads(1)
+    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
+        cfg = compose(config_name="train", overrides=[f"model={a.model}", f"data.n_train={a.n_train}"])
+    config = OmegaConf.to_container(cfg, resolve=True)
+    plant = pipeline.make_plant(config["robot"], config["camera"], config["plant"])
+    seeds = list(range(a.n_seeds))
+
+    def train(ck=None):
+        return pipeline.train(plant, config["model"], seeds, a.n_train, log_every=100, compile="true",
+                              checkpoints=ck)
+
+    ref = train()
+    k = random.Random(a.seed_delay).randrange(1, a.n_train)
+    meta = pipeline.checkpoint_meta(config["model"], plant, config)
+    out = Path(a.out) / f"compiled_{a.model}"
+    try:
+        train(resume.Checkpoints(out, 0, 0, meta, StopAfter(k), 100))
+    except resume.Interrupted:
+        pass
+    got = train(resume.Checkpoints(out, 0, 0, meta, resume.new_flag(), 100))
+    diffs = {key: float((ref.learner.state[key].double() - got.learner.state[key].double()).abs().max())
+             for key in ref.learner.state if not torch.equal(ref.learner.state[key], got.learner.state[key])}
+    print(f"| {a.model} | {a.n_seeds} | {a.n_train} | {k} | compiled {ref.compiled}/{got.compiled} | "
+          f"{'identical' if not diffs else 'max |diff| ' + str(diffs)} | {load_line()} |")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("check", choices=["sigint", "kill9", "preempt", "cost"])
+    p.add_argument("check", choices=["sigint", "kill9", "preempt", "cost", "compiled"])
     p.add_argument("--model", default="sc")
     p.add_argument("--n-seeds", type=int, default=1)
     p.add_argument("--n-train", type=int, default=50_000)
@@ -273,7 +325,8 @@ def main() -> None:
     a = p.parse_args()
     Path(a.out).mkdir(parents=True, exist_ok=True)
     print(f"<!-- {' '.join(sys.argv)} | commit {commit()} | {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} -->")
-    {"sigint": cmd_sigint, "kill9": cmd_kill9, "preempt": cmd_preempt, "cost": cmd_cost}[a.check](a)
+    {"sigint": cmd_sigint, "kill9": cmd_kill9, "preempt": cmd_preempt, "cost": cmd_cost,
+     "compiled": cmd_compiled}[a.check](a)
 
 
 if __name__ == "__main__":

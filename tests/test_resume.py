@@ -44,10 +44,10 @@ def run_config(model: str):
     return OmegaConf.to_container(cfg, resolve=True)
 
 
-def train(config, seeds, checkpoints=None, workers=1):
+def train(config, seeds, checkpoints=None, workers=1, seeds_per_batch=0):
     plant = pipeline.make_plant(config["robot"], config["camera"], config["plant"])
     return pipeline.train(plant, config["model"], seeds, N, workers=workers, log_every=LOG, compile="false",
-                          checkpoints=checkpoints), plant
+                          checkpoints=checkpoints, seeds_per_batch=seeds_per_batch), plant
 
 
 def assert_same_network(a, b):
@@ -60,20 +60,40 @@ def assert_same_network(a, b):
 @pytest.mark.parametrize("model, n_seeds, workers", [("sc", 2, 1), ("sc", 8, 1), ("sc_paper", 2, 1),
                                                      ("ksom", 2, 1), ("ksom", 4, 2)])
 def test_interrupt_at_a_random_step_then_resume_gives_the_same_network(tmp_path, model, n_seeds, workers):
-    """sc with 8 seeds looks ahead (its steps pack the winners' slots), ksom 4 seeds in 2 worker
-    processes: each batch stops at step k, saves, and the resumed run (checkpointing every 80 steps
-    on the way) ends with the uninterrupted run's tensors and robot moves, bit for bit."""
+    """sc with 8 seeds looks ahead (its steps pack the winners' slots), ksom 4 seeds in 2 batches
+    of 2 in 2 worker processes: each batch stops at step k, saves, and the resumed run
+    (checkpointing every 80 steps on the way) ends with the uninterrupted run's tensors and robot
+    moves, bit for bit."""
     config = run_config(model)
     seeds = list(range(n_seeds))
-    ref, plant = train(config, seeds)
+    per_batch = 2 if workers > 1 else 0
+    ref, plant = train(config, seeds, seeds_per_batch=per_batch)
     k = random.Random(f"{model}{n_seeds}").randrange(1, N)  # a step that is no log point (LOG = 40) in most draws
     meta = pipeline.checkpoint_meta(config["model"], plant, config)
-    stopped = resume.Checkpoints(tmp_path, 0, 0, meta, SignalAfter(k), LOG)
+    stopped = resume.Checkpoints(tmp_path, 0, 0, meta, SignalAfter(k), LOG, n_seeds)
     with pytest.raises(resume.Interrupted):
-        train(config, seeds, stopped, workers)
+        train(config, seeds, stopped, workers, per_batch)
     states = resume.saved_states(tmp_path)
     assert [s["step"] for s in states] == [k] * workers and sum(len(s["seeds"]) for s in states) == n_seeds
-    resumed, _ = train(config, seeds, resume.Checkpoints(tmp_path, 2 * LOG, 0, meta, resume.new_flag(), LOG), workers)
+    resumed, _ = train(config, seeds, resume.Checkpoints(tmp_path, 2 * LOG, 0, meta, resume.new_flag(), LOG, n_seeds),
+                       workers, per_batch)
+    assert_same_network(ref, resumed)
+
+
+def test_batches_one_after_another_keep_the_finished_ones_work(tmp_path):
+    """4 seeds in 2 batches run in this process: the first finishes and saves its state at N, the
+    second is stopped near step k; the resume trains only the second, to the same networks."""
+    config = run_config("ksom")
+    seeds = [0, 1, 2, 3]
+    ref, plant = train(config, seeds, seeds_per_batch=2)
+    meta = pipeline.checkpoint_meta(config["model"], plant, config)
+    k = 101
+    with pytest.raises(resume.Interrupted):  # the flag is read once a step (and between fits)
+        train(config, seeds, resume.Checkpoints(tmp_path, 0, 0, meta, SignalAfter(N + k), LOG, 4), 1, 2)
+    first, second = resume.saved_states(tmp_path)
+    assert (first["seeds"], first["step"]) == ([0, 1], N) and second["seeds"] == [2, 3]
+    assert k - 5 < second["step"] <= k
+    resumed, _ = train(config, seeds, resume.Checkpoints(tmp_path, 0, 0, meta, resume.new_flag(), LOG, 4), 1, 2)
     assert_same_network(ref, resumed)
 
 
@@ -179,10 +199,10 @@ def files_complete(run_dir: Path):
 
 
 def test_kill_9_leaves_every_file_absent_or_complete_and_the_run_resumes(tmp_path):
-    """kill -9 of the run's processes (a 4-seed run: two worker processes) at a random moment
+    """kill -9 of the run's processes (a 4-seed run: 2 batches in two worker processes) at a random moment
     after the first checkpoint, twice, then a run in the same directory finishes it."""
     run_dir = tmp_path / "run"
-    args = CLI + ["n_seeds=4", "workers=2", "checkpoint.every_steps=100"]
+    args = CLI + ["n_seeds=4", "seeds_per_batch=2", "workers=2", "checkpoint.every_steps=100"]
     rng = random.Random(9)
     for _ in range(2):
         proc = start(args, run_dir)
