@@ -113,3 +113,54 @@ def test_with_led_makes_mesh_paths_absolute(tmp_path):
     text = path.read_text()
     assert "package://" not in text and 'filename="meshes' not in text
     assert '<link name="led"/>' in text
+
+
+def test_unit_plant_marks_the_rows_an_unseen_look_touched(powercube):
+    # row 1 points the arm straight up (out of frame): its look gets a stand-in and is marked, and
+    # a probe (2-D look) near row 2 that is unseen marks row 2 only
+    seen_theta = powercube.sample_workspace(2, torch.Generator().manual_seed(5))[0]
+    theta = torch.stack([seen_theta[0], torch.zeros(6, dtype=torch.float64), seen_theta[1]]).unsqueeze(0)  # [1, 3, 6]
+    uplant = RenderedUnitPlant(powercube)
+    unit = powercube.normaliser.theta_to_unit(theta)
+    uplant.track((1, 3))
+    v, x = uplant.observe(unit)
+    assert torch.isfinite(v).all()
+    assert uplant.tainted.tolist() == [[False, True, False]]
+    probe = unit[0, 2:3].clone()
+    probe[0, 0] = probe[0, 0] + 0.01
+    uplant.track((1, 3))
+    uplant.observe(unit)
+    assert uplant.tainted.tolist() == [[False, True, False]]
+    powercube.scene.min_fill, fill = 1.01, powercube.scene.min_fill  # every look unseen
+    try:
+        uplant.observe(probe)
+    finally:
+        powercube.scene.min_fill = fill
+    assert uplant.tainted.tolist() == [[False, True, True]]
+
+
+def test_isolated_targets_on_the_rendered_plant(powercube):
+    # the model-based reference with the exact model: the rendered targets are reached to well
+    # under a pixel of the LED's measured position (the centroid check's size), lost targets counted
+    from vmc_torch.learners import build_learner
+    from vmc_torch.render import evaluate_isolated_rendered
+
+    learner = build_learner("ibvs", 1, 1, 6, "cpu", torch.float64)
+    learner.init_state([torch.Generator().manual_seed(0)])
+    learner.set_model(powercube.model)
+    errors, info = evaluate_isolated_rendered(learner, powercube, 8, ["la"], 3, seed=7)
+    kept = errors["la"]["pixel"].shape[-1]
+    assert kept == round(8 * (1 - info["targets_lost_share"]["la"]))
+    assert kept >= 4
+    assert float(errors["la"]["pixel"][-1].mean()) < 1.0
+    assert float(errors["la"]["cartesian_mm"][-1].mean()) < 3.0
+
+
+def test_calibration_detections_are_the_measured_centroids(powercube):
+    from vmc_torch.render import calibration_detections
+
+    xw, uv = calibration_detections(powercube, 6, torch.Generator().manual_seed(8))
+    assert xw.shape == (6, 3) and uv.shape == (2, 6, 2)
+    with torch.no_grad():
+        analytic = torch.stack([c.project(xw) for c in powercube.rig.cameras])
+    assert float((uv - analytic).norm(dim=-1).max()) < 1.0
