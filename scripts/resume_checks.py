@@ -5,6 +5,7 @@
   python scripts/resume_checks.py preempt --n-train 20000 --out DIR              # (3) submitit_local requeue
   python scripts/resume_checks.py cost    --n-seeds 4 --n-train 50000 --out DIR  # (4) checkpointing's cost
   python scripts/resume_checks.py compiled --model ksom --n-train 2000 --out DIR  # compile=true, in process
+  python scripts/resume_checks.py write --n-seeds 20 --capacity 72 --out DIR      # one checkpoint's seconds
 
 Each prints a Markdown block (command, numbers, load) for the results page; every run is
 `python -m vmc_torch.train` as a user types it (compile=false, log.figures=false).
@@ -309,9 +310,53 @@ def cmd_compiled(a) -> None:
           f"{'identical' if not diffs else 'max |diff| ' + str(diffs)} | {load_line()} |")
 
 
+def cmd_write(a) -> None:
+    """What one checkpoint costs a run of n_seeds sc networks: the seconds to save (and load) a
+    batch's state whose banks hold `--capacity` slots (a 50,000-sample sc run ends near 48-72)."""
+    import shutil
+
+    import torch
+
+    from vmc_torch import pipeline, resume
+    from vmc_torch.learners import build_learner
+
+    torch.set_num_threads(1)
+    plant = pipeline.make_plant({"urdf": "powercube.urdf", "end_link": "tool"}, _camera(), {})
+    lr = build_learner(a.model, a.n_seeds, a.n_train, plant.n_joints, "cpu", torch.float32)
+    lr.init_state(pipeline.seed_generators(range(a.n_seeds), "cpu", 0))
+    if hasattr(lr, "grow"):
+        lr.grow(a.capacity)
+    out = Path(a.out) / "write"
+    ck = resume.Checkpoints(out, 0, 0, {"config": {}, "plant": "x"}, resume.new_flag(), 500, a.n_seeds)
+    seeds = list(range(a.n_seeds))
+    moves = torch.zeros(a.n_seeds)
+    times = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        path = ck.save(seeds, lr, 1, moves, torch.Generator().manual_seed(0), 0.0)
+        times.append(time.perf_counter() - t0)
+    size = path.stat().st_size
+    t0 = time.perf_counter()
+    ck.load(seeds, lr, None)
+    load_s = time.perf_counter() - t0
+    shutil.rmtree(out)
+    print(f"| {a.model} | {a.n_seeds} | {a.capacity} | {size / 2**20:.0f} MiB | save {min(times):.2f} s "
+          f"(of {', '.join(f'{t:.2f}' for t in times)}) | load {load_s:.2f} s | "
+          f"{100 * min(times) / 300:.2f} % of a 5-minute interval | {load_line()} |")
+
+
+def _camera():
+    import yaml
+
+    from vmc_torch.paths import conf_dir
+
+    return yaml.safe_load((conf_dir() / "camera" / "default.yaml").read_text())
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("check", choices=["sigint", "kill9", "preempt", "cost", "compiled"])
+    p.add_argument("check", choices=["sigint", "kill9", "preempt", "cost", "compiled", "write"])
+    p.add_argument("--capacity", type=int, default=72)
     p.add_argument("--model", default="sc")
     p.add_argument("--n-seeds", type=int, default=1)
     p.add_argument("--n-train", type=int, default=50_000)
@@ -326,7 +371,7 @@ def main() -> None:
     Path(a.out).mkdir(parents=True, exist_ok=True)
     print(f"<!-- {' '.join(sys.argv)} | commit {commit()} | {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} -->")
     {"sigint": cmd_sigint, "kill9": cmd_kill9, "preempt": cmd_preempt, "cost": cmd_cost,
-     "compiled": cmd_compiled}[a.check](a)
+     "compiled": cmd_compiled, "write": cmd_write}[a.check](a)
 
 
 if __name__ == "__main__":
