@@ -107,6 +107,25 @@ limit, near a singular configuration or leave the network's answers; results.jso
 `start_branch` says which and why per seed). Tracking moves per point: one move and one fine move
 (2), plus joint probes every 4 points (6 moves, 1.5 a point; on the noisy arm 12 moves both ways,
 3 a point).
+
+What a user needs to know: `evaluate ... task=line|ellipse|csv` tracks in `sc`'s tracking mode.
+The start branch is chosen among the criterion's candidates for a path the learnt model predicts
+the arm can follow (`tracking.start=predict`; `criterion` is the old behaviour) and then kept: a
+missed point is servoed back to in the same branch; `tracking.branch_change=true` allows a fresh
+coarse move into another branch, counted as `coarse_moves`. On a noisy sensor (`deploy=imperfect`,
+`plant=imperfect`, or `tracking.noise_px=...`) the tracker filters where the arm is seen, probes
+with larger moves both ways and learns J only from long displacements; with an exact sensor it
+behaves as before. Online learning stays on; on a noisy sensor a fine move teaches A in
+proportion to its signal to noise (the sub-pixel fine moves of tracking teach it little).
+
+Why the condition number and not only the room picks the start: on the development checkpoint
+(seeds 11-14, not the one below) every start candidate of the ellipse was tracked in turn
+(`start=criterion` with a criterion forcing candidate k, commit e86b037): 41 of 72 candidates
+lose the path. Each seed's best-conditioned predicted path followed it; every path predicted to
+leave the network's answers lost it; the predicted room alone did not separate them (clean
+0.02-0.28, lost 0.00-0.10). With `start_cond_ratio=1.5` and `start_room_min=0.05` one of the 12
+candidates left viable (1, 6, 2 and 3 per seed) lost the path (seed 12). Both values were set
+there; the 20-seed checkpoint below (seeds 100-119) was not looked at before this run.
 """
 
 

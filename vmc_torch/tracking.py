@@ -82,8 +82,9 @@ class TrackOptions:
     probe_every: int = 4  # track: measure J by joint probes every this many points too (0: never; 6 moves each)
     probe_start: bool = True  # track: measure J once at the first point (6 small joint moves) instead of the network's A
     back_max_rad: float = 0.03  # track: the largest joint change one move back inside `margin` may make (rad): a path that starts on a limit leaves it gradually
-    step_max_rad: float = 0.1  # track: the largest joint change one tracking move may make (rad)
+    step_max_rad: float = 0.06  # track: the largest joint change one tracking move may make (rad): a move and a fine move then change a joint by <= 0.12 rad (7 deg) a point
     start: str = "predict"  # track: the start branch: predict (among candidates whose predicted joint path stays clear, see predict_paths) | chain (whose chain of nearest answers never jumps) | criterion (the criterion alone)
+    predict_stride: int = 2  # track, start=predict: the prediction steps this many points at a time (caps scaled with it)
     start_room_min: float = 0.05  # track, start=predict: a predicted path must keep this far (normalised) from every joint limit
     start_cond_ratio: float = 1.5  # track, start=predict: ... and its worst condition number within this factor of the best candidate's
     rehearse_jump: float = 1.0  # track, start=chain: a start branch is viable when its chain never jumps more (normalised)
@@ -107,6 +108,8 @@ class TrackOptions:
             raise ConfigError(f"tracking.reference {self.reference!r} not supported. Available: start, network")
         if self.start not in STARTS:
             raise ConfigError(f"tracking.start {self.start!r} not supported. Available: {', '.join(STARTS)}")
+        if self.predict_stride < 1:
+            raise ConfigError(f"tracking.predict_stride must be >= 1, got {self.predict_stride}")
         if self.recover_steps < 0:
             raise ConfigError(f"tracking.recover_steps must be >= 0, got {self.recover_steps}")
         if not math.isfinite(self.noise_px):
@@ -378,7 +381,10 @@ def predict_paths(learner, u_all: torch.Tensor, start: torch.Tensor, closed: boo
     room = (1 - cur.abs()).amin(-1)
     cond = torch.zeros_like(room)
     lost = torch.zeros_like(room, dtype=torch.bool)
-    order = list(range(1, u_all.shape[0])) + ([0] if closed else [])
+    # every `predict_stride`-th point (the caps scaled with it): a prediction, not a plan
+    k = max(1, int(opt.predict_stride))
+    order = list(range(k, u_all.shape[0], k)) + ([0] if closed else [u_all.shape[0] - 1] if (u_all.shape[0] - 1) % k else [])
+    pull_max, step_max, back_max = pull_max * k, step_max * k, back_max * k
     for prev, p in zip([0] + order[:-1], order):
         th, A, mask, _ = branch_candidates(learner, u_all[p].expand(S, 1, -1))
         d = torch.cdist(cur, th[:, 0]).masked_fill(~mask[:, 0].unsqueeze(1), float("inf"))  # [S, C, Cw]
@@ -526,7 +532,11 @@ def _track_loop(net, learner, uplant, u_all, u_px, x_ref, crit, theta, fine_step
             thetas, vs, xs, outs = [theta], [v], [x], [outside]
             secant.reset(theta, v)
             for _ in range(max(opt.start_fine_steps, fine_steps)):
-                step, _, _ = _newton_step(J, theta, u - v_hat, opt.margin)
+                # Newton, and all the way back inside `margin` in J's null space: the first point's
+                # configuration is where the potential keeps it, so a closed path closes on it
+                J_pinv, _, _, P_row, _ = _rank3(J)
+                step, _, _ = _newton_step(J, theta, u - v_hat, opt.margin, J_pinv)
+                step = step + mat_vec(eye - P_row, theta.clamp(-1 + opt.margin, 1 - opt.margin) - theta)
                 cmd, outside = uplant.command(theta + _limited(theta, step))
                 v_new, x_new, vh_new = _look(uplant, cmd, J, theta, v_hat, gain)
                 J = secant(J, theta, v, cmd, v_new)
