@@ -2,8 +2,7 @@
 import pytest
 import torch
 
-from vmc_torch.learners.compiled import compile_support
-from vmc_torch.linalg import UNROLL_MIN_BATCH, register_compile_ops, solve_spd_right, solve_spd_right_unrolled
+from vmc_torch.linalg import batch_inner, solve_spd_right, solve_spd_right_unrolled
 
 
 def _spd(*lead, F=14, k=6, seed=0, dtype=torch.float64):
@@ -40,11 +39,28 @@ def test_eager_solve_is_lapack():
     assert torch.equal(solve_spd_right(R4, Q4), torch.linalg.solve(R4, Q4.transpose(-1, -2)).transpose(-1, -2))
 
 
-@pytest.mark.skipif(compile_support("cpu") is not None, reason=f"inductor cannot compile here: {compile_support('cpu')}")
-def test_compiled_solve_matches_lapack():
-    """Compiled (inductor, one graph) the written-out solve agrees with LAPACK to float32 rounding."""
-    register_compile_ops()
-    R, Q = _spd(2, UNROLL_MIN_BATCH // 2, F=14, dtype=torch.float32)
-    got = torch.compile(solve_spd_right, fullgraph=True, dynamic=False)(R, Q)
+@pytest.mark.parametrize("lead", [(1,), (2, 16)])
+def test_compiled_solve_is_the_written_out_one(lead):
+    """Compiled (one graph, any batch: one matrix and 32) solve_spd_right takes the written-out
+    solve, no LAPACK call in the graph, and agrees with LAPACK to float32 rounding (dynamo's graph
+    run as traced; inductor compiles it inside sc's step, tests/test_compile.py)."""
+    torch._dynamo.reset()
+    ops = []
+
+    def backend(gm, example_inputs):
+        ops.extend(str(n.target) for n in gm.graph.nodes if n.op == "call_function")
+        return gm.forward
+
+    R, Q = _spd(*lead, F=14, dtype=torch.float32)
+    got = torch.compile(solve_spd_right, fullgraph=True, dynamic=False, backend=backend)(R, Q)
+    assert ops and not [op for op in ops if "linalg" in op or "cholesky" in op], ops
     ref = solve_spd_right(R, Q)
     assert ((got - ref).abs().max() / ref.abs().max()) < 1e-5
+
+
+def test_batch_inner_moves_the_batch_innermost():
+    """x [..., a, b] -> [a, b, ...] contiguous: entry (i, j) is x[..., i, j]."""
+    x = torch.arange(2 * 3 * 4 * 5.0).view(2, 3, 4, 5)
+    y = batch_inner(x)
+    assert y.shape == (4, 5, 2, 3) and y.is_contiguous()
+    assert torch.equal(y[1, 2], x[..., 1, 2])

@@ -182,10 +182,12 @@ def test_prismatic_and_tilted_axis(tmp_path):
     assert (r.jacobian(th[:16]) - J_chain).abs().max() <= 1e-7
     J_ad = torch.func.vmap(torch.func.jacrev(r.position))(th[:16])
     assert (r.jacobian(th[:16]) - J_ad).abs().max() <= 1e-12
-    # compiled, 500 configurations take the joint-by-joint pass (linalg.written_out): the same FK
-    torch._dynamo.reset()
-    compiled = torch.compile(r.position, fullgraph=True, backend="aot_eager")(th)
-    assert (compiled - r.position(th)).abs().max() <= 1e-15
+    # compiled, any batch (here 3 and 500 configurations) takes the joint-by-joint pass
+    # (linalg.written_out): the same FK
+    for batch in (th[:3], th):
+        torch._dynamo.reset()
+        compiled = torch.compile(r.position, fullgraph=True, backend="aot_eager")(batch)
+        assert (compiled - r.position(batch)).abs().max() <= 1e-15
 
 
 def test_unknown_urdf_tags_are_one_warning(tmp_path, caplog, capfd):
