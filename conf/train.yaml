@@ -18,7 +18,7 @@ steps_per_call: 0  # compiled: training steps per call of one graph (0 = 1)
 
 hydra:
   run:
-    dir: ${oc.select:resume,outputs/${model.name}/${now:%Y-%m-%d_%H-%M-%S}}  # resume=DIR: that run's directory
+    dir: ${vmc_or:${resume},outputs/${model.name}/${now:%Y-%m-%d_%H-%M-%S}}  # resume=DIR: that run's directory
   sweep:
     dir: multirun/${model.name}/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.override_dirname}  # e.g. model.explore=0.05,seed=3: one folder per job

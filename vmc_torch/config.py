@@ -211,6 +211,9 @@ DEPLOY = ("none", "imperfect", "rendered")
 
 
 def register() -> None:
+    # conf/train.yaml's run dir: `resume` where given, else the usual dated folder (oc.select
+    # would take resume's value, None, since the key exists)
+    OmegaConf.register_new_resolver("vmc_or", lambda value, default: value if value else default, replace=True)
     cs = ConfigStore.instance()
     for name, node in model_schemas().items():
         cs.store(group="model", name=f"{name}_schema", node=node)
