@@ -12,7 +12,6 @@ from vmc_torch.criteria import Candidates, choose, condition_number
 from vmc_torch.lattice import Lattice
 from vmc_torch.errors import ConfigError
 from vmc_torch.learners import KSOM, SubclusterSOM, UnitPlant, build_learner
-from vmc_torch.learners.compiled import frozen_gc
 from vmc_torch.learners.ksom import self_motion
 from vmc_torch.plant import Plant
 from vmc_torch.pipeline import draw_streams, join_seeds, make_training_data, seed_generators
@@ -868,38 +867,3 @@ def test_reach_outside_flag_and_limiter(plant, limiter):
     with pytest.raises(ConfigError):
         lr.reach(u, up, "ma", None, fine_steps=-1)
     assert lr.reach(u, up, "ma", None, fine_steps=0).theta.shape[0] == 1
-
-
-def test_fit_hides_older_objects_from_the_collector_and_restores_them(plant, data40):
-    """During fit the objects alive before it are frozen (gc.freeze: full collections walk only
-    what the run made), after it none are; a caller's own freeze is left exactly as it was."""
-    import gc
-
-    u, th = data40
-
-    def run():
-        seen = []
-        lr = KSOM(1, u.shape[1], lattice=[2, 2, 2], **SCHED, dtype=F64)
-        lr.init_state([torch.Generator().manual_seed(7)])
-        lr.fit(u, th, UnitPlant(plant), on_log=lambda t, means: seen.append(gc.get_freeze_count()), log_every=10)
-        return seen
-
-    assert gc.get_freeze_count() == 0
-    seen = run()
-    assert len(seen) == 4 and min(seen) > 10_000  # torch alone keeps far more objects than this
-    assert gc.get_freeze_count() == 0
-    gc.freeze()
-    try:
-        mine = gc.get_freeze_count()
-        # neither refrozen (above mine: what the run made joins it) nor given back (0); a frozen object
-        # that dies meanwhile leaves the count, so it may drop by a few (2 of 463,230 in one test run)
-        assert all(mine - 100 <= c <= mine for c in run()) and mine - 100 <= gc.get_freeze_count() <= mine
-    finally:
-        gc.unfreeze()
-    # what StepRunner calls after a graph compiled: the objects made since entry are frozen too
-    with frozen_gc() as freeze:
-        at_entry = gc.get_freeze_count()
-        made = [[i] for i in range(1000)]  # 1,001 tracked containers
-        freeze()
-        assert gc.get_freeze_count() >= at_entry + 1001
-    assert gc.get_freeze_count() == 0 and len(made) == 1000

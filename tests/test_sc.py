@@ -234,10 +234,11 @@ def test_rls_forgetting_tracks_a_new_map(anchor):
 @pytest.mark.parametrize("rows_only", [False, True])
 def test_anchor_reobserved_after_eq22_and_moves(plant, rows_only, monkeypatch):
     """Neuron 0 always wins (u_t near w_0, the others far); constant eta_t = 0.5; K = 0.5.
-    rows_only: the step's 16 rows take the path that re-observes only Eq. (22)'s beta rows (at
-    least UNROLL_MIN_BATCH of them, here 8: beta and 7 repeats); otherwise it observes every row."""
-    if rows_only:
-        monkeypatch.setattr("vmc_torch.learners.sc.UNROLL_MIN_BATCH", 8)
+    rows_only: sigma_sub = 0.1 <= ONE_MOVED_SIGMA, so the step re-observes only Eq. (22)'s beta
+    row; otherwise ONE_MOVED_SIGMA is put below it and the step observes every row (the same
+    numbers: h for any other slot is below 1e-9)."""
+    if not rows_only:
+        monkeypatch.setattr("vmc_torch.learners.sc.ONE_MOVED_SIGMA", 0.05)
     sched, n_sched = dict({"eta_w": [1e-9, 1e-9], "eta_t": [0.5, 0.5], "eta_a": [0.5, 0.5], "sigma": [1.0, 1.0]}, schedule="constant"), 100
     lr = RedundantSOM(1, n_sched, lattice=[2, 2, 2], **sched, K=0.5, sigma_sub=0.1, capacity=16, dtype=F64,
                       **{**BARE, "explore": 0.0})
