@@ -141,7 +141,7 @@ def main() -> None:
 
     plant = Plant.default(dtype=torch.float64)
     out, res = Path(a.out), Path(a.results)
-    res.mkdir(exist_ok=True)
+    res.mkdir(parents=True, exist_ok=True)
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
     load = " ".join(Path("/proc/loadavg").read_text().split()[:3]) if Path("/proc/loadavg").exists() else "?"
     configs = [("sc, tracking (default)", a.sc, "track", [])]

@@ -190,6 +190,33 @@ def test_a_path_through_a_near_singular_configuration(small):
     assert opt.start == "predict" and not opt.branch_change  # the defaults this test is about
 
 
+def test_the_lab_arm_keeps_the_path_below_the_noise(small):
+    """The line (Eq. 34) on the seeded imperfect arm (links +-3 mm, joint zeros +-1 deg, cameras
+    +-5 mm / +-0.3 deg, 0.3 px noise, whole pixels): no joint step over 7 degrees, no coarse move,
+    and where the arm really is lies closer to the path than one look's error; the same tracker
+    told the sensor is exact (noise_px=0: Broyden from every sub-pixel move) does much worse."""
+    from vmc_torch.imperfect import make_true_plant
+    from vmc_torch.tasks import line_points
+
+    _, learner, plant = small
+    true = make_true_plant(plant, generator=torch.Generator().manual_seed(1234))
+    pts = line_points(200)
+    got = {}
+    for name, opt in (("noisy", TrackOptions()), ("assumed exact", TrackOptions(noise_px=0.0))):
+        uplant = UnitPlant(true, limiter=learner.limiter, generator=torch.Generator().manual_seed(0),
+                           normaliser=plant.normaliser)
+        out = track_path(learner, uplant, true.project(pts.to(true.dtype)), pts, ["la", "ma"], 1, True, opt)
+        got[name] = {c: trajectory_report(e, th, ex, 1, pts, 1, False) for c, (e, th, ex) in out.items()}
+    for c, r in got["noisy"].items():
+        bad = got["assumed exact"][c]
+        print(c, r["cartesian_mm"]["mean"], r["pixel_true"]["mean"], r["pixel"]["mean"], r["max_joint_step_rad"],
+              "| assumed exact:", bad["cartesian_mm"]["mean"], bad["pixel_true"]["mean"], bad["max_joint_step_rad"])
+        assert r["max_joint_step_rad"] <= SEVEN_DEG and r["coarse_moves"] == 0, (c, r["max_joint_step_rad"])
+        assert r["pixel_true"]["mean"] <= 0.6 and r["cartesian_mm"]["mean"] <= 3.0, (c, r["pixel_true"]["mean"])
+        assert r["pixel"]["mean"] <= 1.2  # seen: the look's own error (~0.8 px) on top
+        assert bad["pixel_true"]["mean"] >= 2 * r["pixel_true"]["mean"], (c, bad["pixel_true"]["mean"])
+
+
 class OneNeuron:
     """A learnt model with one neuron and two sub-clusters (the tracking's view of a learner:
     winner, its candidates theta^j + A^j (u - v^j)): both move joint i with image coordinate i

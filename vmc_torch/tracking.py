@@ -531,21 +531,31 @@ def _track_loop(net, learner, uplant, u_all, u_px, x_ref, crit, theta, fine_step
             moves0 = 1 + (probe_moves if opt.probe_start else 0)
             thetas, vs, xs, outs = [theta], [v], [x], [outside]
             secant.reset(theta, v)
-            for _ in range(max(opt.start_fine_steps, fine_steps)):
+            n_settle = max(opt.start_fine_steps, fine_steps)
+            moves0 = torch.full((B, 1), float(moves0), device=dev, dtype=dt)
+            active = torch.ones(B, 1, dtype=torch.bool, device=dev)
+            for i in range(2 * n_settle):
+                if i == n_settle:  # still off the path: J measured again where the arm is, then as many moves more
+                    active = ((u - v_hat) * u_half).norm(dim=-1) > opt.far_px
+                    if not bool(active.any()):
+                        break
+                    J = torch.where(active[..., None, None], probe(theta, v_hat), J)
+                    moves0 = moves0 + active * float(probe_moves)
                 # Newton, and all the way back inside `margin` in J's null space: the first point's
                 # configuration is where the potential keeps it, so a closed path closes on it
                 J_pinv, _, _, P_row, _ = _rank3(J)
                 step, _, _ = _newton_step(J, theta, u - v_hat, opt.margin, J_pinv)
                 step = step + mat_vec(eye - P_row, theta.clamp(-1 + opt.margin, 1 - opt.margin) - theta)
-                cmd, outside = uplant.command(theta + _limited(theta, step))
+                cmd, outside = uplant.command(theta + _limited(theta, step) * active.unsqueeze(-1))
                 v_new, x_new, vh_new = _look(uplant, cmd, J, theta, v_hat, gain)
                 J = secant(J, theta, v, cmd, v_new)
-                theta, v, x, v_hat = cmd, v_new, x_new, vh_new
+                a3 = active.unsqueeze(-1)
+                theta, v, x, v_hat = cmd, torch.where(a3, v_new, v), torch.where(a3, x_new, x), torch.where(a3, vh_new, v_hat)
                 thetas.append(theta), vs.append(v), xs.append(x), outs.append(outside)
-                moves0 += 1
+                moves0 = moves0 + active
             keep = fine_steps + 1
             result = ReachResult(torch.stack(thetas[-keep:]), torch.stack(vs[-keep:]), torch.stack(xs[-keep:]),
-                                 torch.stack(outs[-keep:]), torch.full((B, 1), float(moves0), device=dev, dtype=dt))
+                                 torch.stack(outs[-keep:]), moves0)
             parts.append(reach_errors(result, x_ref[:1], u_px[:1], u_half))
             coarse.append(torch.ones(B, 1, dtype=torch.bool, device=dev))
             recover.append(torch.zeros(B, 1, dtype=torch.bool, device=dev))
