@@ -4,7 +4,6 @@ D-H table."""
 from __future__ import annotations
 
 import os
-import platform
 import shutil
 import subprocess
 import sys
@@ -71,23 +70,10 @@ def test_unpacked_wheel_runs_from_another_directory(wheel, tmp_path):
     assert "mm per pixel" in proc.stdout
 
 
-def test_the_tcache_tunable_is_added_once_next_to_the_users_own():
-    from vmc_torch.malloc import tuned_environment
-
-    assert tuned_environment({"HOME": "/h"}, "glibc") == {"HOME": "/h", "GLIBC_TUNABLES": "glibc.malloc.tcache_count=4096"}
-    kept = tuned_environment({"GLIBC_TUNABLES": "glibc.malloc.trim_threshold=1"}, "glibc")
-    assert kept["GLIBC_TUNABLES"] == "glibc.malloc.trim_threshold=1:glibc.malloc.tcache_count=4096"
-    # set already (the restarted process, or the user's own count), opted out, or not glibc: nothing
-    assert tuned_environment({"GLIBC_TUNABLES": "glibc.malloc.tcache_count=9"}, "glibc") is None
-    assert tuned_environment({"VMC_TORCH_MALLOC": "default"}, "glibc") is None
-    assert tuned_environment({}, "") is None
-
-
-@pytest.mark.skipif(not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc",
-                    reason="the restart is for glibc")
-def test_the_train_entry_composes_its_config_in_the_restarted_process(tmp_path):
-    # the process that composes the config reads its own GLIBC_TUNABLES (a string option shows it)
-    base = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", "VMC_TORCH_MALLOC")}
+def test_the_train_entry_leaves_the_users_environment_as_it_is(tmp_path):
+    """No re-exec with allocator tunables: the process that composes the config sees the
+    environment it was started with (a string option shows GLIBC_TUNABLES)."""
+    base = {k: v for k, v in os.environ.items() if k != "GLIBC_TUNABLES"}
 
     def seen(env):
         proc = subprocess.run([sys.executable, "-m", "vmc_torch.train", "--cfg", "job", "--resolve",
@@ -96,24 +82,6 @@ def test_the_train_entry_composes_its_config_in_the_restarted_process(tmp_path):
         assert proc.returncode == 0, proc.stderr[-2000:]
         return next(line for line in proc.stdout.splitlines() if line.startswith("dtype:"))
 
-    assert seen(base) == "dtype: glibc.malloc.tcache_count=4096"
-    assert seen({**base, "VMC_TORCH_MALLOC": "default"}) == "dtype: none"
+    assert seen(base) == "dtype: none"
+    assert seen({**base, "GLIBC_TUNABLES": "glibc.malloc.tcache_count=64"}) == "dtype: glibc.malloc.tcache_count=64"
 
-
-def test_the_restart_runs_the_same_command_line_or_goes_on_untuned(monkeypatch):
-    from vmc_torch import malloc
-
-    monkeypatch.setattr(malloc.sys, "platform", "linux")
-    monkeypatch.setattr(malloc.platform, "libc_ver", lambda: ("glibc", "2.36"))
-    monkeypatch.delenv("GLIBC_TUNABLES", raising=False)
-    monkeypatch.delenv("VMC_TORCH_MALLOC", raising=False)
-    calls = []
-    monkeypatch.setattr(malloc.os, "execve", lambda path, argv, env: calls.append((path, argv, env["GLIBC_TUNABLES"])))
-    malloc.restart_tuned()
-    assert calls == [(sys.executable, sys.orig_argv, "glibc.malloc.tcache_count=4096")]
-
-    def refused(*args):
-        raise PermissionError("exec not allowed here")
-
-    monkeypatch.setattr(malloc.os, "execve", refused)
-    malloc.restart_tuned()  # no exec: the process goes on as it started
