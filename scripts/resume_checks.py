@@ -29,7 +29,7 @@ TIMING = {"train_seconds", "data_seconds", "eval_seconds", "compile_seconds"}
 
 def base_args(a) -> list:
     return [f"model={a.model}", f"n_seeds={a.n_seeds}", f"data.n_train={a.n_train}", f"eval.n_test={a.n_test}",
-            "compile=false", "log.figures=false", "log.progress=false", f"seed={a.seed}"]
+            "compile=false", "log.figures=false", "log.progress=false", f"seed={a.seed}", *a.extra]
 
 
 def start(args, run_dir, **kw):
@@ -367,6 +367,7 @@ def main() -> None:
     p.add_argument("--every-steps", type=int, default=1000)
     p.add_argument("--repeats", type=int, default=1)
     p.add_argument("--out", required=True)
+    p.add_argument("extra", nargs="*", help="more overrides for every run (e.g. seeds_per_batch=2 workers=2)")
     a = p.parse_args()
     Path(a.out).mkdir(parents=True, exist_ok=True)
     print(f"<!-- {' '.join(sys.argv)} | commit {commit()} | {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} -->")

@@ -227,3 +227,27 @@ def test_checkpoint_options_are_checked_in_one_line(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "vmc_torch.train", *CLI, f"resume={tmp_path / 'none'}",
                            f"hydra.run.dir={tmp_path}"], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 2 and "holds no checkpoint of a training run" in proc.stderr.strip().splitlines()[-1]
+
+
+def test_sigterm_to_the_main_process_stops_every_worker_batch(tmp_path):
+    """SIGTERM to the main process only (as `kill PID` or a scheduler sends it) of a run in 2
+    worker processes: each batch saves its state (the flag is shared), exit 143, one line naming
+    both batches' steps; no process is left; the directory's own state then finishes the run."""
+    run_dir = tmp_path / "run"
+    args = CLI + ["n_seeds=4", "seeds_per_batch=2", "workers=2", "checkpoint.every_steps=100"]
+    proc = start(args, run_dir)
+    wait_for("train_state/seeds_*.safetensors", run_dir, proc)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 143, err[-2000:]
+    last = err.strip().splitlines()[-1]
+    assert "Traceback" not in err and last.startswith("interrupted (SIGTERM) at steps "), err[-2000:]
+    states = resume.saved_states(run_dir / resume.STATE_DIR)
+    assert [s["seeds"] for s in states] == [[0, 1], [2, 3]]
+    assert all(f"{s['step']} (seeds {s['seeds'][0]}-{s['seeds'][-1]})" in last for s in states)
+    with pytest.raises(ProcessLookupError):  # the session's processes (the workers) are gone
+        os.killpg(proc.pid, 0)
+    again = start(args, run_dir)
+    _, err = again.communicate(timeout=300)
+    assert again.returncode == 0, err[-2000:]
+    assert "continuing from step" in err and (run_dir / "results.json").is_file()

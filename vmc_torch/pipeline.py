@@ -342,19 +342,20 @@ def _train_batch(plant, model, seeds, n_train, noise_seed, log_dir, log_every, p
             bar.update(step)
         u, theta = norm.u_to_unit(u), norm.theta_to_unit(theta)
         compile_seconds, stop = 0.0, checkpoints.stopper()
-        while step < n_train:  # one fit per checkpoint interval, each from the step the last ended at
-            learner.fit(u[:, step:], theta[:, step:], uplant, x_train=x[:, step:], t_offset=step,
-                        streams={k: v[:, step:] for k, v in streams.items()}, stop=stop, **fit)
-            step, moves = step + learner.steps_done, moves + learner.robot_moves
-            compile_seconds += learner.compile_seconds
-            if step < n_train or checkpoints.stopping or checkpoints.keeps_finished(seeds):
-                checkpoints.save(seeds, learner, step, moves, uplant.generator,
-                                 seconds + time.perf_counter() - t0 - compile_seconds)
-                stop = checkpoints.stopper()  # the next interval from now
-            if checkpoints.stopping:
-                if bar is not None:
-                    bar.close()
-                raise Interrupted(checkpoints.flag.value)
+        with checkpoints.batch_signals():
+            while step < n_train:  # one fit per checkpoint interval, each from the step the last ended at
+                learner.fit(u[:, step:], theta[:, step:], uplant, x_train=x[:, step:], t_offset=step,
+                            streams={k: v[:, step:] for k, v in streams.items()}, stop=stop, **fit)
+                step, moves = step + learner.steps_done, moves + learner.robot_moves
+                compile_seconds += learner.compile_seconds
+                if step < n_train or checkpoints.stopping or checkpoints.keeps_finished(seeds):
+                    checkpoints.save(seeds, learner, step, moves, uplant.generator,
+                                     seconds + time.perf_counter() - t0 - compile_seconds)
+                    stop = checkpoints.stopper()  # the next interval from now
+                if checkpoints.stopping:
+                    if bar is not None:
+                        bar.close()
+                    raise Interrupted(checkpoints.flag.value)
         learner.robot_moves_per_sample = moves / max(n_train, 1)  # as one fit: the sum over every step
         t0 -= seconds  # the seconds of the runs this one continues
     if device.type == "cuda":

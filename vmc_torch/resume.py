@@ -85,6 +85,31 @@ class Checkpoints:
         """Whether a signal asked the run to stop (or, in a forked batch, its main process died)."""
         return bool(self.flag is not None and self.flag.value)
 
+    @contextlib.contextmanager
+    def batch_signals(self):
+        """While a batch trains in a forked worker: its first SIGINT / SIGTERM sets the flag (the
+        batch saves after its step), a second ends the process at once.  Outside a batch a worker
+        keeps the default handling (a pool's terminate() ends an idle worker with SIGTERM)."""
+        if os.getpid() == self.owner or self.flag is None:  # the main process: SignalGuard's
+            yield
+            return
+        got = []
+
+        def handle(signum, frame):
+            got.append(signum)
+            if len(got) == 1:
+                if not self.flag.value:
+                    self.flag.value = signum
+                return
+            _die_of(signum)
+
+        previous = {sig: signal.signal(sig, handle) for sig in SIGNALS}
+        try:
+            yield
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+
     def stopper(self) -> Callable[[int], bool]:
         """Learner.fit's `stop`: True after a step that is a checkpoint's (or an interrupt's)."""
         deadline = time.monotonic() + 60 * self.every_minutes
@@ -178,6 +203,12 @@ def _first_difference(a, b, key: str) -> str:
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
+def _die_of(signum: int) -> None:
+    """End this process as the signal's default action does."""
+    signal.signal(signum, signal.SIG_DFL)
+    os.kill(os.getpid(), signum)
+
+
 def preemption_signal() -> Optional[int]:
     """The signal a submitit job is warned with before preemption or timeout (its handler is
     installed when the job starts; SUBMITIT_PREEMPT_SIGNAL, default USR2); None outside one."""
@@ -196,6 +227,7 @@ class SignalGuard:
 
     def __init__(self, flag):
         self.flag = flag
+        self.owner = os.getpid()  # a forked child inherits the handler: it keeps the default there
         self.in_training = False
         self.preempt = preemption_signal()
         self.previous: Dict[int, object] = {}
@@ -218,6 +250,15 @@ class SignalGuard:
             self.in_training = False
 
     def _handle(self, signum, frame) -> None:
+        if os.getpid() != self.owner:  # a worker process (its batches: Checkpoints.batch_signals)
+            if signum == self.preempt:  # the main process hands it to submitit
+                return
+            previous = self.previous.get(signum)
+            if callable(previous):
+                previous(signum, frame)
+            elif previous != signal.SIG_IGN:
+                _die_of(signum)
+            return
         if self.in_training and not self.flag.value:
             self.flag.value = signum
             return
