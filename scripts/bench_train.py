@@ -13,7 +13,8 @@ A step trains every seed on one sample: "us a seed-sample" = train_seconds / (n_
 compile_seconds (the calls that compiled and the compiler's set-up) are apart from train_seconds.
 --cold: every row that may compile runs with TORCHINDUCTOR_CACHE_DIR an empty folder of its own
 (a new user's first run); otherwise the rows share the machine's cache (a compiled row runs once
-first to warm it, untimed, where --warm-first is given).  --before REF: a git worktree of REF is
+first to warm it, untimed, where --warm-first is given).  --device cuda: the timings synchronise
+(pipeline.train) and every step runs under torch.cuda.set_sync_debug_mode("error").  --before REF: a git worktree of REF is
 made in a temporary folder and each row runs again with it first on the path (the code as it was
 at REF, its entry points' GLIBC_TUNABLES included), so before and after are timed in one run.
 """
@@ -44,7 +45,7 @@ plant = pipeline.make_plant({"urdf": "powercube.urdf", "end_link": "tool"}, came
 kw = {"seeds_per_batch": a["seeds_per_batch"]} if a["seeds_per_batch"] else {}
 t0 = time.perf_counter()
 out = pipeline.train(plant, {"name": a["learner"]}, list(range(a["n_seeds"])), a["n_train"], workers=a["workers"],
-                     compile=a["compile"], **kw)
+                     compile=a["compile"], sync_check=a["device"].startswith("cuda"), **kw)
 print(json.dumps({"train_seconds": out.train_seconds, "compile_seconds": out.compile_seconds,
                   "compiled": bool(out.compiled), "wall_seconds": time.perf_counter() - t0}))
 """
