@@ -254,7 +254,9 @@ class SignalGuard:
             if signum == self.preempt:  # the main process hands it to submitit
                 return
             previous = self.previous.get(signum)
-            if callable(previous):
+            if signum == signal.SIGTERM:  # a pool's terminate() (whatever a launcher made of it)
+                _die_of(signum)
+            elif callable(previous):
                 previous(signum, frame)
             elif previous != signal.SIG_IGN:
                 _die_of(signum)
