@@ -9,7 +9,8 @@
 (c) Deployed on the true plant (the network keeps the calibrated plant's normalisation): random
     targets given as what the true cameras see, coarse + up to max_fine fine steps; a circle
     (Eq. 35) and a straight line (Eq. 34) specified on the image plane by the true cameras,
-    tracked with one fine step per point (lazy arm, from the zero configuration).
+    tracked with one fine step per point (lazy arm, from the zero configuration) in sc's
+    tracking mode (vmc_torch.tracking; Settings.tracking="reach": a reach per point, the paper's).
 (d) Online learning on the true plant (a trial = one reach to a random target, then
     learner.adapt), evaluating (c) after each trial count (cumulative).
 
