@@ -5,8 +5,8 @@
 
 The same work as `python -m vmc_torch.evaluate checkpoint=CHECKPOINT deploy=rendered
 criterion=la fine_steps=3 n_test=500` (render.deploy_plant + render.evaluate_isolated_rendered),
-restricted to some of the checkpoint's seeds (Learner.select_seeds): a reach's probes make ~26
-looks of 2 renders each, so 4 seeds x 500 targets is ~100,000 renders (~17 CPU-minutes).
+restricted to some of the checkpoint's seeds (Learner.select_seeds): a reach with sc's probes
+makes ~20 looks of 2 renders each, so 4 seeds x 500 targets is ~80,000 renders.
 Prints and writes px and mm (pybullet's link state) after each step, and the occlusion shares.
 """
 from __future__ import annotations
