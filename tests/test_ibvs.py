@@ -115,7 +115,7 @@ def test_ibvs_checkpoint_deployed_on_the_imperfect_plant(tmp_path):
     proc = _cli("vmc_torch.evaluate", [f"checkpoint={run_dir / 'checkpoint.safetensors'}", "deploy=nowhere",
                                        f"hydra.run.dir={out}"], tmp_path)
     assert proc.returncode == 2 and proc.stderr.strip().splitlines() == [
-        "error: deploy 'nowhere' not supported. Available: none, imperfect"]
+        "error: deploy 'nowhere' not supported. Available: none, imperfect, rendered"]
     proc = _cli("vmc_torch.evaluate", [f"checkpoint={run_dir / 'checkpoint.safetensors'}", "deploy=imperfect",
                                        "imperfect.link_mm=-1", f"hydra.run.dir={out}"], tmp_path)
     assert proc.returncode == 2 and proc.stderr.strip().splitlines() == [
