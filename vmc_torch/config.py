@@ -99,7 +99,7 @@ class EvalConf:
     criteria: List[str] = field(default_factory=lambda: ["la", "ma", "mc"])  # redundancy criteria: la (Eq. 29) | ma (Eq. 30) | mc (Eq. 31)
     seed: int = 12345  # test targets are the same for every training seed
     chunk: int = 8192  # targets x seeds per batch
-    compile: str = "false"  # each chunk's reach through torch.compile: true | false | auto (= false: a graph per criterion and chunk shape, minutes each on this CPU with a cold cache; README speed)
+    compile: str = "false"  # each chunk's reach through torch.compile: true | false | auto (= false: a graph per criterion and chunk shape, minutes each on a CPU with a cold cache; docs/performance.md)
 
 
 @dataclass
@@ -134,7 +134,7 @@ class TrainApp:
     device: str = "cpu"  # cpu | cuda
     dtype: str = "float32"  # float32 | float64
     threads: int = 0  # torch CPU threads; 0 = auto: 1 for up to 2 seeds (small tensors), all cores for more
-    compile: str = "auto"  # the training step through torch.compile: true | false | auto (on for runs long enough to repay compiling, README speed)
+    compile: str = "auto"  # the training step through torch.compile: true | false | auto (where inductor's cache holds the job, or a run long enough to repay compiling; docs/performance.md)
     seeds_per_batch: int = 0  # seeds trained in one pass (the partition, so every network, depends on this and n_seeds only); 0 = 10; a GPU: all
     workers: int = 0  # CPU: processes that run batches of seeds at once (no effect on any number); 0 = auto (one per core)
     steps_per_call: int = 0  # compiled training steps per call of one graph (a learner that does not look ahead); 0 = 1
@@ -201,7 +201,7 @@ class EvaluateApp:
     threads: int = 1  # torch CPU threads
     seeds_per_batch: int = 0  # isolated task: seeds that reach in one pass (as training's); 0 = 10; a GPU: all
     workers: int = 0  # isolated task on a CPU: processes that run batches of seeds at once (no effect on any number); 0 = auto
-    compile: str = "false"  # isolated task: each chunk's reach through torch.compile: true | false | auto (= false; README speed)
+    compile: str = "false"  # isolated task: each chunk's reach through torch.compile: true | false | auto (= false; docs/performance.md)
     deploy: str = "none"  # none: the plant it was trained on | imperfect: a seeded true plant with lab errors | rendered: pybullet renders it (vmc_torch.render)
     imperfect: ImperfectConf = field(default_factory=ImperfectConf)
     render: RenderConf = field(default_factory=RenderConf)  # deploy=rendered
@@ -278,7 +278,7 @@ def check_checkpoint(ck, log_every: int) -> None:
 def eval_compile(value, name: str) -> bool:
     """An evaluation's compile option as a bool: true | false | auto; auto is false (compiling the
     reach costs minutes a graph on a CPU with a cold cache, more than a 20-seed evaluation takes:
-    README speed; no GPU was measured).  Anything else: one line naming the value."""
+    docs/performance.md; no GPU was measured).  Anything else: one line naming the value."""
     from .learners.compiled import compile_setting
 
     return compile_setting(value, name) == "true"
