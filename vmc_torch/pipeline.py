@@ -123,13 +123,15 @@ def train(plant: Plant, model: Mapping, seeds: Sequence[int], n_train: int, *, n
     _FORKED.update(plant=plant, model=dict(model), n_train=n_train, noise_seed=noise_seed, log_dir=log_dir,
                    log_every=log_every, compile=compile, steps_per_call=steps_per_call, checkpoints=checkpoints,
                    sync_check=sync_check, ledger=ledger, keys=keys)
+    release = None  # the warm-up's start signal: closed when this run's training ends
     try:
         if (setting == "auto" and not compile and not warm and warm_up and n_train >= AUTO_MIN_STEPS
                 and plant.device.type == "cpu" and (os.cpu_count() or 1) > n_workers
                 and compile_support(plant.device) is None):
-            pid = _warm_up_in_background(batches)
+            pid, release = _warm_up_in_background(batches)
             print(f"compile=auto: inductor's cache does not hold this job's graphs, so it trains eagerly; "
-                  f"a background process (pid {pid}, a spare core) compiles them for the next run", file=sys.stderr)
+                  f"once training ends a background process (pid {pid}) compiles them for the next run",
+                  file=sys.stderr)
         if len(batches) == 1:
             with batch_threads(plant.device):
                 out = _run_batch(batches[0], progress)
@@ -146,6 +148,8 @@ def train(plant: Plant, model: Mapping, seeds: Sequence[int], n_train: int, *, n
             data_seconds, compile_seconds = max(p[2] for p in parts), max(p[3] for p in parts)
     finally:
         _FORKED.clear()
+        if release is not None:
+            os.close(release)
     learner = join_seeds(plant, model, n_train, batches, [p[0] for p in parts])
     learner.compact()
     learner.robot_moves_per_sample = torch.cat([p[1] for p in parts]).to(plant.device)
@@ -243,14 +247,20 @@ def join_seeds(plant: Plant, model: Mapping, n_train: int, shards: Sequence[Sequ
 _FORKED: Dict = {}  # what the forked shard workers read (set just before the pool starts)
 
 
-def _warm_up_in_background(batches: Sequence[Sequence[int]]) -> int:
+def _warm_up_in_background(batches: Sequence[Sequence[int]]):
     """Fork a process, detached from this one's session and output, at the lowest priority, that
-    trains the first batch of each batch size compiled (the same shapes, so the same graphs) and
-    enters each in the compile ledger, then exits; its results are thrown away.  -> its pid."""
+    waits until this run's training has ended (it competes with no timed step: two compiling and
+    training processes on two cores slowed eager training by 20-50 %), then trains the first
+    batch of each batch size compiled (the same shapes, so the same graphs), enters each in the
+    compile ledger and exits; its results are thrown away.  -> (its pid, the fd to close when
+    training has ended: the child starts then, or when this process dies)."""
+    start_read, start_write = os.pipe()
     pid = os.fork()
     if pid:
-        return pid
+        os.close(start_read)
+        return pid, start_write
     try:  # the child: never returns
+        os.close(start_write)
         os.setsid()  # a Ctrl-C of the run is not the warm-up's
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, signal.SIG_DFL)
@@ -258,6 +268,7 @@ def _warm_up_in_background(batches: Sequence[Sequence[int]]) -> int:
         for fd in (0, 1, 2):
             os.dup2(null, fd)
         os.nice(19)
+        os.read(start_read, 1)  # end of file: the parent closed it (training ended) or died
         torch.set_num_threads(1)
         compile_in_process()
         _FORKED.update(compile=True, checkpoints=None, log_dir=None)
