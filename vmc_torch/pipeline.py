@@ -187,12 +187,18 @@ def batch_threads(device):
         yield
         return
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    torch.set_flush_denormal(True)  # (as the entry points set it for the whole process)
+    _batch_settings()
     try:
         yield
     finally:
         torch.set_num_threads(threads)
+
+
+def _batch_settings() -> None:
+    """What batch_threads sets, for a worker process that runs batches only: one torch thread,
+    denormals flushed (as the entry points set it for the whole process)."""
+    torch.set_num_threads(1)
+    torch.set_flush_denormal(True)
 
 
 def compile_key(model: Mapping, plant: Plant, n_seeds: int, n_train: int, steps_per_call: int = 0) -> str:
@@ -269,7 +275,7 @@ def _warm_up_in_background(batches: Sequence[Sequence[int]]):
             os.dup2(null, fd)
         os.nice(19)
         os.read(start_read, 1)  # end of file: the parent closed it (training ended) or died
-        torch.set_num_threads(1)
+        _batch_settings()
         compile_in_process()
         _FORKED.update(compile=True, checkpoints=None, log_dir=None)
         for b in {len(b): b for b in reversed(batches)}.values():
@@ -291,8 +297,7 @@ def _run_batch(seeds, progress) -> Trained:
 
 def _train_shard(seeds, progress):
     """A batch in a worker process -> _as_part's tuple."""
-    torch.set_num_threads(1)  # batch_threads' settings
-    torch.set_flush_denormal(True)
+    _batch_settings()
     setup = 0.0  # importing inductor's config (~1.8 s): compile time, as StepRunner books it
     if _FORKED["compile"]:
         t0 = time.perf_counter()
@@ -494,8 +499,7 @@ def _evaluate_batch(index):
 
 def _evaluate_shard(index):
     """_evaluate_batch in a worker process, under batch_threads' settings."""
-    torch.set_num_threads(1)
-    torch.set_flush_denormal(True)
+    _batch_settings()
     if _FORKED["eval"][-1]:
         compile_in_process()
     return _evaluate_batch(index)
