@@ -17,12 +17,12 @@ import json
 import os
 import subprocess
 import time
-from pathlib import Path
 
 import torch
 
 from vmc_torch.calibration import calibrate, parameter_errors, reprojection_error
 from vmc_torch.camera import StereoRig
+from vmc_torch.checkpoint import write_atomic
 from vmc_torch.render import RenderedPlant, arm_config, calibration_detections
 
 
@@ -51,10 +51,7 @@ def main() -> None:
                                     f"--seed {args.seed}", "commit": commit, "load_1min": os.getloadavg()[0],
                          "renders_per_second": plant.renders_per_second,
                          "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
-    path = Path(args.out)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(out, indent=2))
-    os.replace(tmp, path)
+    write_atomic(args.out, json.dumps(out, indent=2))
 
 
 if __name__ == "__main__":

@@ -23,6 +23,7 @@ from pathlib import Path
 import torch
 
 from vmc_torch.camera import StereoRig
+from vmc_torch.checkpoint import write_atomic
 from vmc_torch.render import RenderedPlant, arm_config, check_against_model
 
 
@@ -89,10 +90,7 @@ def main() -> None:
         f"--{k} {' '.join(v) if isinstance(v, list) else v}" for k, v in vars(args).items()),
         "commit": commit, "cpu": platform.processor() or platform.machine(),
         "load_1min": os.getloadavg()[0], "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
-    path = Path(args.out)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(out, indent=2))
-    os.replace(tmp, path)
+    write_atomic(args.out, json.dumps(out, indent=2))
     if args.figure:
         figure(plants, Path(args.figure), args.seed)
 

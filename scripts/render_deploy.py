@@ -16,11 +16,11 @@ import json
 import os
 import subprocess
 import time
-from pathlib import Path
 
 import torch
 
 from vmc_torch import pipeline
+from vmc_torch.checkpoint import write_atomic
 from vmc_torch.render import deploy_plant, evaluate_isolated_rendered
 
 
@@ -50,10 +50,7 @@ def main() -> None:
                                     text=True).stdout.strip(), "load_1min": os.getloadavg()[0]}
     print(json.dumps(out, indent=1))
     if args.out:
-        path = Path(args.out)
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(out, indent=2))
-        os.replace(tmp, path)
+        write_atomic(args.out, json.dumps(out, indent=2))
 
 
 if __name__ == "__main__":
