@@ -164,3 +164,91 @@ def test_calibration_detections_are_the_measured_centroids(powercube):
     with torch.no_grad():
         analytic = torch.stack([c.project(xw) for c in powercube.rig.cameras])
     assert float((uv - analytic).norm(dim=-1).max()) < 1.0
+
+
+# ---------------------------------------------------------------- occlusion along a path
+class HidingPlant:
+    """The analytic plant whose LED is hidden wherever the arm puts it in columns [lo, hi) of the
+    left image; the stand-in the unit plant then gives is 20 px off in every coordinate, so a
+    tracker that used an unseen look as a number would be thrown off by it."""
+
+    def __init__(self, plant, lo: float, hi: float):
+        from types import SimpleNamespace
+
+        self.base, self.lo, self.hi = plant, lo, hi
+        self.model = SimpleNamespace(project=lambda x: plant.project(x) + 20.0)
+
+    def __getattr__(self, name):
+        return getattr(self.base, name)
+
+    def hidden(self, u):
+        return (u[..., 0] >= self.lo) & (u[..., 0] < self.hi)
+
+    def look(self, theta):
+        x = self.base.position(theta)
+        u = self.base.project(x)
+        seen = ~self.hidden(u)
+        return torch.where(seen.unsqueeze(-1), u, torch.full_like(u, math.nan)), x, seen
+
+
+def hiding_line(lo=150.0, hi=190.0, n=60):
+    from vmc_torch.plant import Plant
+    from vmc_torch.tasks import line_points
+
+    plant = Plant.default(dtype=torch.float64)
+    x = line_points(n).to(torch.float64)  # the left image's column falls from 249 to 66 px along it
+    fake = HidingPlant(plant, lo, hi)
+    return plant, fake, x, plant.project(x)
+
+
+def test_a_path_drops_the_points_an_unseen_look_touched():
+    # the model-based reference (exact model): every reach lands on its target, so the points whose
+    # target is hidden (and only those, up to one point each side of the band) are dropped, and the
+    # kept points' error is the exact model's (~0 px), not the 20 px-off stand-in's 40 px
+    from vmc_torch.learners import build_learner
+    from vmc_torch.tracking import TrackOptions, track_path, trajectory_report
+
+    plant, fake, x, u = hiding_line()
+    learner = build_learner("ibvs", 1, 1, 6, "cpu", torch.float64)
+    learner.init_state([torch.Generator().manual_seed(0)])
+    learner.set_model(plant)
+    uplant = RenderedUnitPlant(fake)
+    errors, theta, extra = track_path(learner, uplant, u, x, ["la"], 1, True, TrackOptions(mode="reach"))["la"]
+    inside = fake.hidden(u)
+    assert 10 <= int(inside.sum()) <= 30
+    unseen = extra["unseen"][0]
+    assert bool(unseen[inside].all())
+    assert int((unseen & ~inside).sum()) <= 2  # a reach's first move may pass through the band
+    r = trajectory_report(errors, theta, extra, 1, x, 1, False)
+    assert r["occlusion"]["points_kept"] == int((~unseen).sum())
+    assert r["occlusion"]["points_dropped_share"] == pytest.approx(float(unseen.double().mean()))
+    assert r["pixel"]["mean"] < 0.01 and r["pixel"]["max"] < 0.05
+
+
+@pytest.fixture(scope="module")
+def small_sc():
+    """A 1-seed sc on a 4x4x4 lattice, 3000 samples of the analytic plant (a few seconds)."""
+    from vmc_torch import pipeline
+    from vmc_torch.plant import Plant
+
+    plant = Plant.default(dtype=torch.float64)
+    return pipeline.train(plant, {"name": "sc", "lattice": [4, 4, 4]}, [0], 3000, workers=1).learner
+
+
+def test_the_tracker_carries_its_estimate_through_unseen_looks(small_sc):
+    # tracking mode: through the hidden band where the arm is seen is the estimate's prediction (the
+    # 20 px-off stand-in, used as a number, throws the arm 6-97 px off the path there and corrupts
+    # Broyden's J: 7.7 px at the first point after the band, measured), so the arm really stays
+    # near the path in the band and is back on it right after
+    from vmc_torch.tracking import TrackOptions, track_path, trajectory_report
+
+    plant, fake, x, u = hiding_line()
+    errors, theta, extra = track_path(small_sc, RenderedUnitPlant(fake), u, x, ["la"], 1, False, TrackOptions())["la"]
+    unseen, inside = extra["unseen"][0], fake.hidden(u)
+    assert bool(unseen[inside].all()) and int((unseen & ~inside).sum()) <= 3
+    after = torch.arange(u.shape[0]) > int(inside.nonzero().max())
+    assert float(errors["pixel"][1, 0][after].max()) < 0.5
+    # where the arm really is, unseen: dead reckoning on J drifts (0.2 to 11 px over 12 points)
+    assert float(extra["pixel_true"][0][inside].mean()) < 8.0
+    r = trajectory_report(errors, theta, extra, 1, x, 1, False)
+    assert r["pixel"]["max"] < 0.5 and r["occlusion"]["points_kept"] == int((~unseen).sum())

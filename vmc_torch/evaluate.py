@@ -143,9 +143,8 @@ def main(cfg) -> None:
     if cfg.deploy == "rendered":
         deploy.update(renders=plant.scene.renders, renders_per_second=plant.renders_per_second,
                       looks=plant.looks, looks_unseen_share=plant.unseen_share)
-        if name != "isolated":  # (vmc_torch.tracking carries a path's state: no per-point drop yet)
-            deploy["unseen_note"] = ("a path's unseen looks continue with a stand-in (the analytic twin's pixels "
-                                     "of pybullet's LED position); looks_unseen_share counts them")
+        if name != "isolated":  # a point with an unseen look: out of the statistics (tracking.seen_points)
+            deploy["points_dropped_share"] = {c: block["occlusion"]["points_dropped_share"] for c, block in report.items()}
     write_atomic(run_dir / "results.json", json.dumps(results, indent=2))
     print_table(report, run_dir, name, tensorboard=False)
 

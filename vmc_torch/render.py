@@ -42,7 +42,7 @@ from .plant import Plant
 from .robot import Robot
 
 __all__ = ["with_led", "LedScene", "RenderedPlant", "RenderedUnitPlant", "require_pybullet",
-           "LED_LINK", "DEFAULTS"]
+           "LED_LINK", "DEFAULTS", "non_finite_seeds", "restore_seeds"]
 
 LED_LINK = "led"
 # the rendered plant's options (conf/plant/rendered.yaml mirrors them)
@@ -454,59 +454,66 @@ class RenderedUnitPlant(UnitPlant):
 
     A look whose LED is not seen in both images must not become a result. The learners' tensor
     steps cannot branch on it (and a NaN would break their SVDs), so the look returns a stand-in
-    (the analytic twin's pixels of pybullet's LED position) and is *tracked*: after `track(lead)`,
-    `tainted` [lead] bool marks the batch rows (e.g. [S, T] seeds x targets) that any unseen look
-    touched: a look of that leading shape marks its own rows; a 2-D look [K, n] (a probe of some
-    rows: its rows lie within a probe step of rows looked at before) marks the rows it comes from;
-    any other look that is unseen marks every row. The caller drops (evaluation) or undoes
-    (training) tainted rows."""
+    (the analytic twin's pixels of pybullet's LED position) and is *counted*: after `track(lead)`,
+    `unseen_looks` [lead] long counts, per batch row (e.g. [S, T] seeds x targets), the unseen
+    looks that touched it and `tainted` [lead] bool marks the rows it is > 0 for: a look of that
+    leading shape counts for its own rows; a 2-D look [K, n] (a probe of some rows: its rows lie
+    within a probe step of rows looked at before) for the rows it comes from; any other look that
+    is unseen for every row. The caller drops (evaluation, a path's points), undoes (training,
+    online learning) or replaces by its own estimate (vmc_torch.tracking) what an unseen look
+    touched."""
 
     def __init__(self, plant: RenderedPlant, limiter: bool = True, normaliser=None, stand_in: bool = True):
         super().__init__(plant, limiter=limiter, generator=None, normaliser=normaliser)
         self.stand_in = stand_in  # False: an unseen look gives NaN pixels (training: a NaN state is undone)
-        self.tainted: Optional[torch.Tensor] = None
+        self.unseen_looks: Optional[torch.Tensor] = None
         self._lead: tuple = ()
         self._recent: list = []
         self._probes = True
+
+    @property
+    def tainted(self) -> Optional[torch.Tensor]:
+        """[lead] bool: the rows an unseen look touched since track() (None before it)."""
+        return None if self.unseen_looks is None else self.unseen_looks > 0
 
     def without_stream(self) -> "RenderedUnitPlant":
         return self
 
     def track(self, lead: Sequence[int], probes: bool = True) -> None:
-        """Start marking rows of leading shape `lead` (clears `tainted`); probes=False: a 2-D look
-        of another shape is not read as a probe (a training step's looks at bank rows)."""
+        """Start counting unseen looks per row of leading shape `lead` (from zero); probes=False:
+        a 2-D look of another shape is not read as a probe (a training step's looks at bank rows)."""
         self._lead = tuple(int(v) for v in lead)
         self._probes = bool(probes)
         self._recent = []
-        self.tainted = torch.zeros(self._lead, dtype=torch.bool, device=self.plant.device)
+        self.unseen_looks = torch.zeros(self._lead, dtype=torch.long, device=self.plant.device)
 
     def observe(self, theta_unit: torch.Tensor):
         """Move and look: theta_unit [..., n] -> (u_unit [..., 4], x [..., 3] m); unseen looks
-        give the stand-in and are tracked (see the class docstring)."""
+        give the stand-in and are counted (see the class docstring)."""
         u, x, seen = self.plant.look(self.norm.theta_from_unit(theta_unit))
         hidden = ~seen
         if self.stand_in and bool(hidden.any()):  # (host sync: the rendered plant's loop runs on the host anyway)
             with torch.no_grad():
                 stand_in = self.plant.model.project(x.to(self.plant.dtype)).to(u)
             u = torch.where(hidden.unsqueeze(-1), stand_in, u)
-        if self.tainted is not None:
+        if self.unseen_looks is not None:
             self._mark(theta_unit, hidden)
         return self.norm.u_to_unit(u), x
 
     def _mark(self, theta_unit: torch.Tensor, hidden: torch.Tensor) -> None:
         lead, n = tuple(theta_unit.shape[:-1]), theta_unit.shape[-1]
-        flat = self.tainted.view(-1)
+        flat = self.unseen_looks.view(-1)
         if lead == self._lead:
-            flat |= hidden.reshape(-1)
+            flat += hidden.reshape(-1).to(flat.device)
             self._recent = (self._recent + [theta_unit.detach().reshape(-1, n)])[-3:]
         elif self._probes and theta_unit.dim() == 2 and self._recent:
             if bool(hidden.any()):
                 rows = theta_unit.detach()[hidden]  # [h, n]
                 recent = torch.stack(self._recent)  # [r, B, n]
                 d = (rows[:, None, None, :] - recent[None]).abs().amax(-1).amin(1)  # [h, B]
-                flat[d.argmin(-1)] = True
+                flat.index_add_(0, d.argmin(-1).to(flat.device), torch.ones_like(d[:, 0], dtype=flat.dtype))
         elif bool(hidden.any()):
-            flat[:] = True
+            flat += 1
 
 
 # ---------------------------------------------------------------------------------------------
@@ -565,7 +572,7 @@ def renders_per_second(plant: RenderedPlant, n: int = 8, generator: Optional[tor
     return (plant.scene.renders - renders) / max(plant.scene.render_seconds - seconds, 1e-9)
 
 
-def _non_finite_seeds(state: dict, S: int) -> torch.Tensor:
+def non_finite_seeds(state: dict, S: int) -> torch.Tensor:
     """[S] bool: the seeds whose state holds a non-finite value."""
     bad = torch.zeros(S, dtype=torch.bool, device=next(iter(state.values())).device)
     for v in state.values():
@@ -574,10 +581,11 @@ def _non_finite_seeds(state: dict, S: int) -> torch.Tensor:
     return bad
 
 
-def _restore_seeds(state: dict, before: dict, bad: torch.Tensor) -> None:
-    """Put back, in place, the state of the seeds `bad` [S] bool from `before` (a step that used an
-    unseen look is undone). A bank that grew in the step keeps its new rows zero for them (their
-    counts are restored, so those rows are outside the mask)."""
+def restore_seeds(state: dict, before: dict, bad: torch.Tensor) -> None:
+    """Put back, in place, the state of the seeds `bad` [S] bool from `before` (a step or an online
+    update that used an unseen look is undone; the learner's state_changed() then drops caches).
+    A bank that grew in the step keeps its new rows zero for them (their counts are restored, so
+    those rows are outside the mask)."""
     for k, v in state.items():
         old = before[k]
         if v.shape == old.shape:
@@ -629,9 +637,10 @@ def train_rendered(plant: RenderedPlant, model, seeds: Sequence[int], n_train: i
     for t in range(n_train):  # the host loop of a rendered plant: one step, then its check
         before = {k: v.clone() for k, v in learner.state.items()}
         out = learner.train_step(t, u_unit[:, t], theta_unit[:, t], uplant, **{k: v[:, t] for k, v in streams.items()})
-        bad = _non_finite_seeds(learner.state, S)
+        bad = non_finite_seeds(learner.state, S)
         if bool(bad.any()):  # (host sync: the rendered plant's loop runs on the host anyway)
-            _restore_seeds(learner.state, before, bad)
+            restore_seeds(learner.state, before, bad)
+            learner.state_changed()
         skipped += bad.cpu().long()
         if "robot_moves" in out:
             moves += out["robot_moves"].detach().cpu().to(torch.float64)

@@ -44,6 +44,13 @@ Two modes, both sequential over the points and tensor ops over the batch B = cri
            not explain (`reject_snr`); online learning weighs a fine move by its signal to noise.
 
 The learner only commands joint angles and reads pixels: no model Jacobian.
+
+A plant that can fail to see its LED (vmc_torch.render.RenderedUnitPlant: hidden by the arm or
+out of frame) counts its unseen looks per batch row (`_Sight`). An unseen look is never a number:
+where the arm is seen carries on as the estimate's prediction (J dtheta), neither Broyden, nor
+the probes' J, nor online learning learns from it (reach mode: the point's `adapt` is undone for
+that seed), and a point with an unseen look for any seed is marked (extra["unseen"]) and left out
+of the path's error statistics (`seen_points`, trajectory_report's "occlusion").
 """
 from __future__ import annotations
 
@@ -54,11 +61,11 @@ from typing import Dict, List, Optional, Sequence
 import torch
 
 from .criteria import Candidates, Criterion, choose, condition_number, get_criterion
-from .errors import ConfigError
+from .errors import ConfigError, DataError
 from .linalg import mat_vec
 from .learners.base import ReachResult, secant_gain
 from .learners.reach import free_step, position_pinv, probe_jacobian, step_into_limits
-from .metrics import concat_targets, criterion_report, reach_errors, summarise
+from .metrics import TARGET_DIM, concat_targets, criterion_report, reach_errors, summarise
 
 MODES = ("track", "reach")
 JACOBIANS = ("path", "network", "probe")
@@ -145,8 +152,8 @@ def replicate(learner, n: int):
 def batched_criterion(criteria: Sequence[Criterion], n_seeds: int, device) -> Criterion:
     """One criterion for the batch B = len(criteria) x n_seeds: row b scores by criteria[b // S]."""
     fns = [get_criterion(c) for c in criteria]
-    if len(fns) == 1:
-        return fns[0]
+    if len(fns) == 1:  # as given: a learner that knows the criterion by name (ibvs) gets the name
+        return criteria[0]
     which = torch.arange(len(fns), device=device).repeat_interleave(n_seeds)  # [B]
 
     def score(c):
@@ -205,6 +212,33 @@ def online_update(learner, mu: torch.Tensor, j: torch.Tensor, dtheta, dv, rate: 
     learner.update_jacobian(mu, j, dtheta, dv, rate)
 
 
+class _Sight:
+    """Unseen looks per batch row [B, 1], for a plant that can fail to see (track(lead) and
+    unseen_looks, vmc_torch.render.RenderedUnitPlant); any other plant sees every look (`on` False)."""
+
+    def __init__(self, uplant, B: int, device):
+        self.uplant = uplant
+        self.on = hasattr(uplant, "track") and hasattr(uplant, "unseen_looks")
+        if self.on:
+            uplant.track((B, 1))
+        self.zero = torch.zeros(B, 1, dtype=torch.long, device=device)
+
+    def count(self) -> torch.Tensor:
+        """[B, 1] long: the unseen looks of each row so far."""
+        return self.uplant.unseen_looks.clone() if self.on else self.zero
+
+
+def seen_points(errors: Dict[str, torch.Tensor], unseen: torch.Tensor):
+    """A path's errors (a reach_errors dict, points on metrics.TARGET_DIM) at the points no seed
+    had an unseen look at (unseen [S, P] bool; robot_moves kept whole: a cost, not an error).
+    -> (errors there, kept point indices [P'])."""
+    keep = (~unseen.any(dim=0)).nonzero().squeeze(-1)
+    if keep.numel() == 0:
+        raise DataError(f"every one of the path's {unseen.shape[1]} points had a look whose LED was not seen")
+    return {k: v if k == "robot_moves" else v.index_select(TARGET_DIM[k], keep.to(v.device))
+            for k, v in errors.items()}, keep
+
+
 # ---------------------------------------------------------------------------------------------
 # the tracking loop
 # ---------------------------------------------------------------------------------------------
@@ -235,12 +269,16 @@ def track_path(learner, uplant, u_px: torch.Tensor, x_target: Optional[torch.Ten
     u_half = norm.u_half.to(device=dev, dtype=dt)
     x_ref = x_target.to(device=dev, dtype=dt) if x_target is not None else torch.full((u_px.shape[0], 3), float("nan"), device=dev, dtype=dt)
     theta = norm.theta_to_unit(torch.zeros(B, 1, plant.n_joints, device=dev, dtype=dt))
+    sight = _Sight(uplant, B, dev)
     if opt.mode == "reach":
-        parts, coarse = _reach_loop(net, uplant, u_all, u_px, x_ref, crit, theta, fine_steps, online, opt, u_half)
-        extra = {"coarse": coarse, "branch_distance": torch.zeros(coarse.shape, device=dev, dtype=dt)}
+        parts, coarse, unseen = _reach_loop(net, uplant, u_all, u_px, x_ref, crit, theta, fine_steps, online, opt,
+                                            u_half, sight)
+        extra = {"coarse": coarse, "branch_distance": torch.zeros(coarse.shape, device=dev, dtype=dt), "unseen": unseen}
     else:
         parts, extra = _track_loop(net, learner, uplant, u_all, u_px, x_ref, crit, theta, fine_steps, online, opt, u_half,
-                                   closed)
+                                   closed, sight)
+    if not sight.on:  # (a plant that sees every look: no occlusion keys)
+        extra.pop("unseen")
     errors = concat_targets(parts)
     out = {}
     for c_i, c in enumerate(criteria):
@@ -252,22 +290,32 @@ def track_path(learner, uplant, u_px: torch.Tensor, x_target: Optional[torch.Ten
     return out
 
 
-def _reach_loop(net, uplant, u_all, u_px, x_ref, crit, theta, fine_steps, online, opt, u_half):
-    """The paper's protocol: a full reach per point from where the arm was left."""
+def _reach_loop(net, uplant, u_all, u_px, x_ref, crit, theta, fine_steps, online, opt, u_half, sight):
+    """The paper's protocol: a full reach per point from where the arm was left. A point with an
+    unseen look (sight) is marked, and its online update undone for that seed."""
     B = theta.shape[0]
     query = None
     if opt.neighbourhood and hasattr(net, "query_neighbourhood"):
         query = lambda uu, cr, tc: net.query_neighbourhood(uu, cr, tc, sigma=opt.sigma)
-    parts = []
+    parts, unseen = [], []
     for p in range(u_all.shape[0]):
         u = u_all[p].expand(B, 1, -1)
+        n0 = sight.count()
+        before = net.state_dict() if online and sight.on else None
         result = net.reach(u, uplant, crit, theta, fine_steps, query=query)
         if online:
             net.adapt(u, result, uplant, crit, theta)
+        hidden = sight.count() > n0  # [B, 1]
+        if before is not None and bool(hidden.any()):  # (one host sync a point: the plant renders on the host)
+            from .render import restore_seeds
+
+            restore_seeds(net.state, before, hidden[:, 0])
+            net.state_changed()
+        unseen.append(hidden)
         parts.append(reach_errors(result, x_ref[p:p + 1], u_px[p:p + 1], u_half))
         theta = result.theta[-1]
     coarse = torch.ones(B, u_all.shape[0], dtype=torch.bool, device=u_all.device)
-    return parts, coarse
+    return parts, coarse, torch.cat(unseen, dim=1)
 
 
 def _limited(theta: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
@@ -441,11 +489,16 @@ def _look(uplant, cmd, J, theta, v_hat, gain: float):
     """Move to cmd and look: -> (v seen [.., 4], x [.., 3] m, the estimate of where the arm is
     seen). Exact sensor (gain 1): the look itself. Noisy: the estimate moves with the commanded
     joints by J (cmd - theta), then takes `gain` of the look's innovation (a fixed-gain filter:
-    the arm goes where it is commanded, the sensor errs)."""
+    the arm goes where it is commanded, the sensor errs). An unseen look (a plant that counts
+    them: _Sight) is the prediction v_hat + J (cmd - theta): no innovation, nothing learnt."""
+    count = getattr(uplant, "unseen_looks", None)
+    n0 = None if count is None else count.clone()
     v, x = uplant.observe(cmd)
+    pred = v_hat + mat_vec(J, cmd - theta)
+    if n0 is not None:
+        v = torch.where((uplant.unseen_looks > n0).unsqueeze(-1), pred, v)
     if gain >= 1:
         return v, x, v
-    pred = v_hat + mat_vec(J, cmd - theta)
     return v, x, pred + gain * (v - pred)
 
 
@@ -477,7 +530,8 @@ class _Secant:
         return torch.where(use, J_new, J)
 
 
-def _track_loop(net, learner, uplant, u_all, u_px, x_ref, crit, theta, fine_steps, online, opt, u_half, closed=False):
+def _track_loop(net, learner, uplant, u_all, u_px, x_ref, crit, theta, fine_steps, online, opt, u_half, closed=False,
+                sight=None):
     norm = uplant.norm
     B, n = theta.shape[0], theta.shape[-1]
     S = learner.n_seeds
@@ -497,13 +551,20 @@ def _track_loop(net, learner, uplant, u_all, u_px, x_ref, crit, theta, fine_step
     u_half_d = u_half.to(device=dev, dtype=dt)
     secant = _Secant(noisy, opt.secant_min, opt.secant_snr * noise4, opt.reject_snr * math.sqrt(2) * noise4,
                      opt.noisy_secant_rate, u_half_d)
-    probe = lambda th, vh: probe_jacobian(uplant, th, vh, probe_step, central=noisy)
+    sight = sight or _Sight(None, B, dev)
+
+    def probe(th, vh, J_old):  # J measured by joint probes; where a probe's look was unseen, J_old kept
+        n0 = sight.count()
+        J_new = probe_jacobian(uplant, th, vh, probe_step, central=noisy)
+        return torch.where((sight.count() > n0)[..., None, None], J_old, J_new)
+
     probe_moves = 2 * n if noisy else n
     v, x = uplant.observe(theta)
-    parts, coarse, branch_d, recover, px_true = [], [], [], [], []
+    parts, coarse, branch_d, recover, px_true, unseen = [], [], [], [], [], []
     start_info = {}
     for p in range(u_all.shape[0]):
         u = u_all[p].expand(B, 1, -1)
+        n_point = sight.count()
         if p == 0:  # onto the path, in a branch the learnt model predicts can follow the whole path
             th_all, A_all, mask, _ = branch_candidates(net, u)
             cond_now = condition_number(A_all)
@@ -525,9 +586,12 @@ def _track_loop(net, learner, uplant, u_all, u_px, x_ref, crit, theta, fine_step
                 beta = choose(Candidates(th_all, th_all, A_all, viable, cond_now, theta), crit)  # [B, 1]
             theta0 = _pick(th_all, beta)
             cmd, outside = uplant.command(theta0)
+            n0 = sight.count()
             v, x = uplant.observe(cmd)
+            v = torch.where((sight.count() > n0).unsqueeze(-1), u, v)  # unseen: where the coarse move aimed
             theta, v_hat = cmd, v
-            J = probe(theta, v) if opt.probe_start else position_pinv(_pick(A_all, beta))
+            J_net = position_pinv(_pick(A_all, beta))
+            J = probe(theta, v, J_net) if opt.probe_start else J_net
             moves0 = 1 + (probe_moves if opt.probe_start else 0)
             thetas, vs, xs, outs = [theta], [v], [x], [outside]
             secant.reset(theta, v)
@@ -539,7 +603,7 @@ def _track_loop(net, learner, uplant, u_all, u_px, x_ref, crit, theta, fine_step
                     active = ((u - v_hat) * u_half).norm(dim=-1) > opt.far_px
                     if not bool(active.any()):
                         break
-                    J = torch.where(active[..., None, None], probe(theta, v_hat), J)
+                    J = torch.where(active[..., None, None], probe(theta, v_hat, J), J)
                     moves0 = moves0 + active * float(probe_moves)
                 # Newton, and all the way back inside `margin` in J's null space: the first point's
                 # configuration is where the potential keeps it, so a closed path closes on it
@@ -561,6 +625,7 @@ def _track_loop(net, learner, uplant, u_all, u_px, x_ref, crit, theta, fine_step
             recover.append(torch.zeros(B, 1, dtype=torch.bool, device=dev))
             branch_d.append(torch.zeros(B, 1, device=dev, dtype=dt))
             px_true.append(_true_px(uplant, x, u_px[:1]))
+            unseen.append(sight.count() > n_point)
             home = theta
             continue
         moves = torch.zeros(B, 1, device=dev, dtype=dt)
@@ -570,7 +635,7 @@ def _track_loop(net, learner, uplant, u_all, u_px, x_ref, crit, theta, fine_step
             mu, j = _branch_slot(net, u, theta)
             J = position_pinv(_pick(branch_candidates(net, u)[1], j))
         if reprobe:  # J measured where the arm is: one small move of each joint (n extra moves; 2n noisy)
-            J = J + probe_blend * (probe(theta, v_hat) - J)
+            J = J + probe_blend * (probe(theta, v_hat, J) - J)
             moves = moves + probe_moves
         if bool(miss.any()):  # servo back in the same branch (one host sync a point: a controller's decision)
             theta, v, x, v_hat, J, m, miss = _recover(uplant, theta, v, x, v_hat, J, u, miss, opt, step_max, gain,
@@ -610,12 +675,16 @@ def _track_loop(net, learner, uplant, u_all, u_px, x_ref, crit, theta, fine_step
         for k in range(fine_steps):
             step, _, _ = _newton_step(J, theta, u - v_hat, opt.margin)
             cmd, outside = uplant.command(theta + _limited(theta, _capped(step, step_max)))
+            n0 = sight.count()
             v_new, x_new, vh_new = _look(uplant, cmd, J, theta, v_hat, gain)
             dtheta, dv = cmd - theta, v_new - v
             J = secant(J, theta, v, cmd, v_new)
             if online and k == 0:  # Eq. (26) on the sub-cluster the arm is in, as the paper learns online
                 mu, j = _branch_slot(net, u, theta)
-                online_update(net, mu, j, dtheta, dv, eta_a if not noisy else eta_a * _snr_gate(dv, u_half, noise4))
+                rate = eta_a if not noisy else eta_a * _snr_gate(dv, u_half, noise4)
+                if sight.on:  # nothing learnt from an unseen look
+                    rate = rate * (sight.count() == n0).to(dt)
+                online_update(net, mu, j, dtheta, dv, rate)
             theta, v, x, v_hat = cmd, v_new, x_new, vh_new
             thetas.append(theta), vs.append(v), xs.append(x), outs.append(outside)
         moves = moves + 1.0 + fine_steps
@@ -625,8 +694,10 @@ def _track_loop(net, learner, uplant, u_all, u_px, x_ref, crit, theta, fine_step
         recover.append(miss | (moves > 1.0 + fine_steps + (probe_moves if reprobe else 0)))
         branch_d.append(mat_vec(N, ref - theta).norm(dim=-1))
         px_true.append(_true_px(uplant, x, u_px[p:p + 1]))
+        unseen.append(sight.count() > n_point)
     extra = {"coarse": torch.cat(coarse, dim=1), "branch_distance": torch.cat(branch_d, dim=1),
-             "recovered": torch.cat(recover, dim=1), "pixel_true": torch.cat(px_true, dim=1), "start": start_info}
+             "recovered": torch.cat(recover, dim=1), "pixel_true": torch.cat(px_true, dim=1), "start": start_info,
+             "unseen": torch.cat(unseen, dim=1)}
     return parts, extra
 
 
@@ -662,7 +733,7 @@ def _recover(uplant, theta, v, x, v_hat, J, u, miss, opt, step_max, gain, secant
     at step_max per joint, limit-weighted), only where still missed (a masked arm does not move).
     -> (theta, v, x, v_hat, J, robot moves [B, 1], still missed [B, 1])."""
     m4 = miss[..., None, None]
-    J = torch.where(m4, probe(theta, v_hat), J)
+    J = torch.where(m4, probe(theta, v_hat, J), J)
     moves = miss * float(probe_moves)
     for _ in range(opt.recover_steps):
         step, _, _ = _newton_step(J, theta, u - v_hat, opt.margin)
@@ -705,7 +776,14 @@ def is_closed(points: torch.Tensor) -> bool:
 def trajectory_report(errors, theta: torch.Tensor, extra: Dict, report_step: int, points_one_lap: torch.Tensor,
                       laps: int, closed: bool) -> Dict:
     """The results.json block of one trajectory task and criterion (DESIGN.md schema).
-    theta [S, P, 6] rad (P = laps x points per lap); points_one_lap [P1, 3] m."""
+    theta [S, P, 6] rad (P = laps x points per lap); points_one_lap [P1, 3] m. With
+    extra["unseen"] [S, P] (a plant that can fail to see): the errors are those of the points
+    no seed had an unseen look at, and "occlusion" gives the shares (the joint metrics use every
+    point: the arm went there)."""
+    unseen = extra.get("unseen")
+    keep = None
+    if unseen is not None:
+        errors, keep = seen_points(errors, unseen)
     r = criterion_report(errors, report_step)
     k = r["report_step"]
     mm = errors["cartesian_mm"][k]
@@ -741,7 +819,10 @@ def trajectory_report(errors, theta: torch.Tensor, extra: Dict, report_step: int
     if "recovered" in extra:
         r["recovered_points"] = int(extra["recovered"].sum())
     if "pixel_true" in extra:  # where the arm really is in the images, without the sensor's error
-        r["pixel_true"] = summarise(extra["pixel_true"])
+        r["pixel_true"] = summarise(extra["pixel_true"] if keep is None else extra["pixel_true"][:, keep])
+    if unseen is not None:
+        r["occlusion"] = {"points_dropped_share": 1.0 - keep.numel() / unseen.shape[1], "points_kept": int(keep.numel()),
+                          "seed_points_unseen_share": float(unseen.to(torch.float64).mean())}
     st = extra.get("start") or {}
     if st:
         r["start_branch"] = {"candidate_per_seed": [int(v) for v in st["candidate"]],
