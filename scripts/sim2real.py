@@ -1,6 +1,8 @@
 """Sim-to-real (paper §5.2, §5.4): train offline on a calibrated model, deploy on the "true" arm.
 
     python scripts/sim2real.py --n-train 50000 --seed 0 --trials 0,20,100,500 --out results/
+    python scripts/sim2real.py --real rendered --modes adapt --trials 0,500 --report rendered_sim2real.md \
+        --json results/rendered_sim2real.json --out results/   # the true plant rendered by pybullet
 
 The work is vmc_torch.sim2real.sim2real (see its docstring); this is the command line. A Markdown
 section is written into OUT/REPORT.md (replacing an earlier one from this script).
@@ -16,6 +18,7 @@ from pathlib import Path
 
 import torch
 
+from vmc_torch.checkpoint import write_atomic
 from vmc_torch.errors import VmcError
 from vmc_torch.sim2real import Settings, report_markdown, sim2real, write_report
 
@@ -59,7 +62,7 @@ def main(argv=None) -> None:
     section = report_markdown(result)
     write_report(Path(args.out) / args.report, section)
     if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=2, default=float))
+        write_atomic(args.json, json.dumps(result, indent=2, default=float))
     print(section)
 
 

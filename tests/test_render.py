@@ -167,16 +167,27 @@ def test_calibration_detections_are_the_measured_centroids(powercube):
 
 
 # ---------------------------------------------------------------- occlusion along a path
+class Shifted:
+    """A plant whose projection is 20 px off in every coordinate (the hiding plant's twin)."""
+
+    def __init__(self, plant):
+        self.base = plant
+
+    def __getattr__(self, name):
+        return getattr(self.base, name)
+
+    def project(self, x):
+        return self.base.project(x) + 20.0
+
+
 class HidingPlant:
     """The analytic plant whose LED is hidden wherever the arm puts it in columns [lo, hi) of the
     left image; the stand-in the unit plant then gives is 20 px off in every coordinate, so a
     tracker that used an unseen look as a number would be thrown off by it."""
 
     def __init__(self, plant, lo: float, hi: float):
-        from types import SimpleNamespace
-
         self.base, self.lo, self.hi = plant, lo, hi
-        self.model = SimpleNamespace(project=lambda x: plant.project(x) + 20.0)
+        self.model = Shifted(plant)
 
     def __getattr__(self, name):
         return getattr(self.base, name)
@@ -252,3 +263,50 @@ def test_the_tracker_carries_its_estimate_through_unseen_looks(small_sc):
     assert float(extra["pixel_true"][0][inside].mean()) < 8.0
     r = trajectory_report(errors, theta, extra, 1, x, 1, False)
     assert r["pixel"]["max"] < 0.5 and r["occlusion"]["points_kept"] == int((~unseen).sum())
+
+
+def test_online_learning_undoes_a_trial_with_an_unseen_look(small_sc):
+    # sim2real's online trials on a plant that sees nothing: every trial's adapt is undone, the
+    # network is bit for bit the trained one; on one that sees everything, adapt changes it
+    from vmc_torch.sim2real import online_trials
+
+    plant = Plant_default()
+    for lo, hi, changed in ((-1e9, 1e9, False), (1e9, 1e9, True)):
+        learner = small_sc.with_options()
+        before = learner.state_dict()
+        state = {}
+        online_trials(learner, RenderedUnitPlant(HidingPlant(plant, lo, hi)), 6, "la", state, 0)
+        same = all(torch.equal(before[k], learner.state[k]) for k in before)
+        assert same != changed
+        assert state["undone"] == (0 if changed else 6) and state["seed_trials"] == 6
+
+
+def Plant_default():
+    from vmc_torch.plant import Plant
+
+    return Plant.default(dtype=torch.float64)
+
+
+def test_sim2real_through_the_rendered_plant():
+    # a tiny run end to end (~3,000 renders): the cameras pybullet renders with are placed 5 mm /
+    # 0.3 deg off the nominal rig (eyes 21 and 24 mm off); calibrating from the rendered detections
+    # recovers them (0.4 / 0.2 mm measured), and every figure is over targets and points whose
+    # looks were all seen, next to ibvs on the same calibrated model
+    from vmc_torch.sim2real import Settings, report_markdown, sim2real
+
+    s = Settings(real="rendered", n_train=1500, n_targets=6, n_path=12, trials=(0, 4), n_calib=50, max_fine=2,
+                 modes=("adapt",))
+    out = sim2real(s, dtype=torch.float64, log=lambda *a: None)
+    for cam in out["calibration"]["cameras"]:
+        assert cam["nominal_param_err"]["eye_mm"] > 15.0
+        assert cam["param_err"]["eye_mm"] < 2.0 and cam["heldout_px"]["mean"] < 0.4
+    assert out["calibration"]["gap_cal_px"] < 0.3 < out["calibration"]["gap_px"]
+    rows = out["rows"]["adapt"]
+    assert [r["trials"] for r in rows] == [0, 4]
+    for r in rows + [out["reference_ibvs"]]:
+        assert 0 <= r["targets_lost_share"] < 1 and 0 <= r["line_points_dropped_share"] < 1
+        assert math.isfinite(r["fine1_px"]) and math.isfinite(r["circle_px"])
+    assert 0 <= rows[1]["trials_undone_share"] <= 1
+    assert out["reference_ibvs"]["final_px"] < 1.0  # the exact arm, a calibrated rig: IBVS converges
+    assert out["rendered"]["renders"] > 0 and out["rendered"]["looks"] * 2 == out["rendered"]["renders"]
+    assert "ibvs" in report_markdown(out)

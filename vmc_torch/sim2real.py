@@ -13,6 +13,17 @@
     tracking mode (vmc_torch.tracking; Settings.tracking="reach": a reach per point, the paper's).
 (d) Online learning on the true plant (a trial = one reach to a random target, then
     learner.adapt), evaluating (c) after each trial count (cumulative).
+(e) The model-based reference `ibvs` on the same calibrated model, deployed as in (c).
+
+Settings.real="rendered": the true plant is pybullet's (vmc_torch.render, the [sim] extra): the
+arm `arm`'s URDF with its LED, rendered by cameras placed off the nominal rig by
+camera_shift_mm / camera_rot_deg (the arm's links and joint zeros are the URDF's: link_mm,
+joint_offset_deg and the sensor noise do not apply; the sensor is the LED's measured centroid).
+(a) calibrates from rendered detections (world points from pybullet's link state), the targets
+are the LED's measured pixels, and a look whose LED is not seen is never a number: a target
+with one is dropped (targets_lost_share), a path's point with one too (tracking.seen_points:
+<path>_points_dropped_share), and an online trial with one has its adapt undone for that seed
+(trials_undone_share).
 
 `sim2real(...)` returns a dict of every number; `report_markdown(result)` renders it.
 `scripts/sim2real.py` is the command line.
@@ -31,7 +42,7 @@ import torch
 from . import pipeline
 from .calibration import calibrate, parameter_errors, reprojection_error
 from .camera import StereoRig
-from .errors import ConfigError
+from .errors import ConfigError, DataError
 from .imperfect import calibration_data, make_true_plant
 from .learners import UnitPlant
 from .metrics import reach_errors
@@ -42,6 +53,7 @@ PAPER = {"fine1_px": 12.0, "steps_1px": 15, "track_px": 8.0}
 TARGET = {"fine1_px": 6.0, "steps_1px": 8, "track_px": 4.0}
 BEGIN, END = "<!-- sim2real:begin -->", "<!-- sim2real:end -->"
 MODES = ("adapt", "anchor")
+REALS = ("imperfect", "rendered")
 
 
 @dataclass
@@ -71,8 +83,13 @@ class Settings:
     modes: Sequence[str] = MODES  # adapt: learner.adapt (Eq. 26); anchor: adapt + the anchors' online rule
     anchor_eta: float = 0.5  # anchor-shift rate (mode anchor)
     anchor_sigma: float = 1.5  # anchor-shift lattice width (mode anchor)
+    real: str = "imperfect"  # the true plant: imperfect (vmc_torch.imperfect) | rendered (pybullet renders it: vmc_torch.render)
+    arm: str = "powercube"  # real=rendered: the arm (vmc_torch.render.ARMS)
+    ibvs: bool = True  # (e): the model-based reference on the same calibrated model
 
     def check(self) -> None:
+        if self.real not in REALS:
+            raise ConfigError(f"real must be one of {', '.join(REALS)}, got {self.real!r}")
         if not self.trials or min(self.trials) < 0:
             raise ConfigError(f"trials must be counts >= 0, got {list(self.trials)}")
         if not self.modes or any(m not in MODES for m in self.modes):
@@ -84,12 +101,16 @@ class Settings:
 
 
 # ------------------------------------------------------------------------------------------ (a)
-def calibrated_plant(true: Plant, nominal: Plant, n_calib: int, seed: int, world: str = "model", log=print):
-    """Tsai-calibrate each camera from LED positions the true cameras see -> (plant, per-camera rows)."""
+def calibrated_plant(true: Plant, nominal: Plant, n_calib: int, seed: int, world: str = "model", log=print,
+                     detections=None):
+    """Tsai-calibrate each camera from LED positions the true cameras see -> (plant, per-camera rows).
+    detections(n, generator) -> (xw [n, 3] m, uv [2, n, 2] px): the points (default: what the true
+    plant's cameras see, imperfect.calibration_data); `true`'s rig is what they are judged against."""
     g = torch.Generator().manual_seed(10_000 + seed)
-    xw, uv = calibration_data(true, nominal, n_calib, g, world=world)
+    draw = detections or (lambda n, gen: calibration_data(true, nominal, n, gen, world=world))
+    xw, uv = draw(n_calib, g)
     # held-out points to check the calibration (same kind of data, fresh draws)
-    xw_t, uv_t = calibration_data(true, nominal, 200, g, world=world)
+    xw_t, uv_t = draw(200, g)
     cams, rows = [], []
     for k, cam in enumerate(nominal.rig.cameras):
         est, rep = calibrate(xw.double(), uv[k].double(), width=cam.width, height=cam.height,
@@ -108,17 +129,26 @@ def calibrated_plant(true: Plant, nominal: Plant, n_calib: int, seed: int, world
     return Plant(nominal.robot, StereoRig(cams), nominal.box_lo.tolist(), nominal.box_hi.tolist()), rows
 
 
+def sees(plant) -> bool:
+    """Whether a plant's looks can be unseen (vmc_torch.render.RenderedPlant: look() -> visible)."""
+    return hasattr(plant, "look")
+
+
 # ------------------------------------------------------------------------------------------ (c)
 def deployment_tasks(true: Plant, n_targets: int, n_path: int, seed: int):
     """Fixed targets (what the true cameras see of reachable poses) and image-plane paths."""
     g = torch.Generator().manual_seed(20_000 + seed)
-    theta_t, x_t, _ = true.sample_workspace(n_targets, g)
-    theta_c, _, _ = true.sample_workspace(n_targets, g)
-    u_t = true.observe(theta_t, g)  # noisy, rounded
+    if sees(true):  # rendered: the LED's measured pixels at poses where both cameras see it
+        theta_t, x_t, u_t = true.sample_workspace(n_targets, g)
+        theta_c, _, _ = true.model.sample_workspace(n_targets, g)
+    else:
+        theta_t, x_t, _ = true.sample_workspace(n_targets, g)
+        theta_c, _, _ = true.sample_workspace(n_targets, g)
+        u_t = true.observe(theta_t, g)  # noisy, rounded
     paths = {"circle": ellipse_points(n_path), "line": line_points(n_path)}
     for name, pts in paths.items():
         pts = pts.to(true.dtype)
-        if not bool(true.valid(pts).all()):
+        if not bool(getattr(true, "model", true).valid(pts).all()):
             raise ConfigError(f"the {name} leaves the true plant's box or images")
         paths[name] = pts
     return {"theta": theta_t, "x": x_t, "u": u_t, "theta_current": theta_c}, paths
@@ -128,25 +158,45 @@ def deployment_metrics(learner, uplant: UnitPlant, targets, paths, criterion: st
                        threshold_px: float, noise_seed: int, tracking: str = "track") -> Dict[str, float]:
     """Reach the targets (coarse + max_fine fine steps) and track the paths on uplant's plant ->
     the deployment figures (means over seeds and targets). tracking: the paths in sc's tracking
-    mode (vmc_torch.tracking, its defaults), or "reach" (a reach per point, the paper's protocol)."""
-    from .tracking import TrackOptions, track_path
+    mode (vmc_torch.tracking, its defaults), or "reach" (a reach per point, the paper's protocol).
+    A plant whose looks can be unseen (rendered): the figures are over the targets and path points
+    no seed had an unseen look at, and the shares dropped are given."""
+    from .tracking import TrackOptions, seen_points, track_path
 
     norm, true = uplant.norm, uplant.plant
-    noisy = UnitPlant(true, limiter=uplant.limiter, generator=torch.Generator().manual_seed(noise_seed),
-                      normaliser=norm)
+    rendered = sees(true)
     S = learner.n_seeds
     u = norm.u_to_unit(targets["u"]).expand(S, -1, -1)
     tc = norm.theta_to_unit(targets["theta_current"]).expand(S, -1, -1)
-    r = learner.reach(u, noisy, criterion, tc, max_fine)
-    e = reach_errors(r, targets["x"], targets["u"], norm.u_half)
+    out = {}
+    if rendered:
+        from .metrics import TARGET_DIM
+        from .render import RenderedUnitPlant
+
+        noisy = RenderedUnitPlant(true, limiter=uplant.limiter, normaliser=norm)
+        noisy.track(u.shape[:-1])
+        r = learner.reach(u, noisy, criterion, tc, max_fine)
+        keep = (~noisy.tainted.any(0)).nonzero().squeeze(-1)  # [T']: no seed's reach had an unseen look
+        if keep.numel() == 0:
+            raise DataError(f"rendered plant: every one of the {u.shape[1]} targets had a look whose LED was not seen")
+        out["targets_lost_share"] = 1.0 - keep.numel() / u.shape[1]
+        e = {k: v.index_select(TARGET_DIM[k], keep) for k, v in
+             reach_errors(r, targets["x"], targets["u"], norm.u_half).items()}
+        # noise-free: the twin's projection of pybullet's LED position (not the centroid), arm vs target
+        clean = (true.project(r.x.index_select(-2, keep)) - true.project(targets["x"][keep])).norm(dim=-1)
+    else:
+        noisy = UnitPlant(true, limiter=uplant.limiter, generator=torch.Generator().manual_seed(noise_seed),
+                          normaliser=norm)
+        r = learner.reach(u, noisy, criterion, tc, max_fine)
+        e = reach_errors(r, targets["x"], targets["u"], norm.u_half)
+        # noise-free: where the true arm really is vs where the target really is
+        clean = (true.image(norm.theta_from_unit(r.theta)) - true.image(targets["theta"])).norm(dim=-1)
     err, mm = e["pixel"], e["cartesian_mm"]  # [k+1, S, T]: seen px, true mm
-    # noise-free: where the true arm really is vs where the target really is
-    clean = (true.image(norm.theta_from_unit(r.theta)) - true.image(targets["theta"])).norm(dim=-1)
     ok = err <= threshold_px + 1e-6
     reached = ok.any(0)  # [S, T]
     first = torch.where(reached, ok.to(torch.int64).argmax(0), torch.full_like(reached, max_fine, dtype=torch.int64))
     steps = first.to(torch.float64)
-    out = {"coarse_px": float(err[0].mean()), "fine1_px": float(err[1].mean()),
+    out = {**out, "coarse_px": float(err[0].mean()), "fine1_px": float(err[1].mean()),
            "fine1_px_median": float(err[1].median()), "fine1_clean_px": float(clean[1].mean()),
            "fine1_mm": float(mm[1].mean()), "final_px": float(err[-1].mean()),
            # median with never-reached targets counted as never (inf if half never got there)
@@ -156,17 +206,30 @@ def deployment_metrics(learner, uplant: UnitPlant, targets, paths, criterion: st
            "reach_1px_frac": float(reached.to(torch.float64).mean()),
            "moves_mean": float(e["robot_moves"].mean())}
     for name, pts in paths.items():
+        first = slice(1, None)  # the points after the first (which starts from theta = 0)
         if tracking == "track" and learner.name == "sc":
             x = pts.to(device=true.device, dtype=true.dtype)
             te, th, extra = next(iter(track_path(learner, noisy, true.project(x), x, [criterion], 1, False, TrackOptions(),
                                                  closed=name == "circle").values()))
+            if rendered:
+                te, keep = seen_points(te, extra["unseen"])
+                out[f"{name}_points_dropped_share"] = 1.0 - keep.numel() / extra["unseen"].shape[1]
+                first = keep != 0
+                extra["pixel_true"] = extra["pixel_true"][:, keep]
             out[f"{name}_px_true"] = float(extra["pixel_true"].mean())  # noise-free: where the arm really is
             out[f"{name}_max_joint_step_rad"] = float((th[:, 1:] - th[:, :-1]).abs().max())
+        elif rendered:  # pipeline.track's work, keeping which points had an unseen look
+            x = pts.to(device=true.device, dtype=true.dtype)
+            te, _, extra = next(iter(track_path(learner, noisy, true.project(x), x, [criterion], 1, False,
+                                                TrackOptions(mode="reach", neighbourhood=False)).values()))
+            te, keep = seen_points(te, extra["unseen"])
+            out[f"{name}_points_dropped_share"] = 1.0 - keep.numel() / extra["unseen"].shape[1]
+            first = keep != 0
         else:
             te, _ = pipeline.track(learner, noisy, pts, criterion, 1, False, False, 1.0)
         px = te["pixel"][1]  # [S, P] seen px after the one fine step
         out[f"{name}_px"] = float(px.mean())
-        out[f"{name}_px_from2"] = float(px[:, 1:].mean())  # without the first point (from theta = 0)
+        out[f"{name}_px_from2"] = float(px[:, first].mean())  # without the first point (from theta = 0)
         out[f"{name}_px_p95"] = float(torch.quantile(px.flatten().double(), 0.95))
         out[f"{name}_coarse_px"] = float(te["pixel"][0].mean())
     return out
@@ -176,33 +239,65 @@ def deployment_metrics(learner, uplant: UnitPlant, targets, paths, criterion: st
 @torch.no_grad()
 def online_trials(learner, uplant: UnitPlant, n: int, criterion: str, state: Dict, seed: int) -> None:
     """n more trials of online learning on uplant's plant: reach a random target (seen by its
-    cameras), then learner.adapt; `state` carries the stream and where the arm was left."""
+    cameras), then learner.adapt; `state` carries the stream and where the arm was left. A plant
+    whose looks can be unseen (rendered): a trial with an unseen look (its reach or its adapt) has
+    its adapt undone for that seed (render.restore_seeds); state["undone"] / state["seed_trials"]
+    count them."""
     norm, true = uplant.norm, uplant.plant
     g = state.setdefault("g", torch.Generator().manual_seed(40_000 + seed))
-    trial = UnitPlant(true, limiter=uplant.limiter, generator=g, normaliser=norm)
+    rendered = sees(true)
+    if rendered:
+        from .render import RenderedUnitPlant, restore_seeds
+
+        trial = RenderedUnitPlant(true, limiter=uplant.limiter, normaliser=norm)
+    else:
+        trial = UnitPlant(true, limiter=uplant.limiter, generator=g, normaliser=norm)
     S = learner.n_seeds
     for _ in range(n):  # trials are sequential: each starts where the last ended
-        theta_t, _, _ = true.sample_workspace(1, g)
-        u = norm.u_to_unit(true.observe(theta_t, g)).expand(S, 1, -1)
+        if rendered:  # a target the cameras see: the LED's measured pixels (unseen draws skipped)
+            u = norm.u_to_unit(true.sample_workspace(1, g)[2]).expand(S, 1, -1)
+        else:
+            theta_t, _, _ = true.sample_workspace(1, g)
+            u = norm.u_to_unit(true.observe(theta_t, g)).expand(S, 1, -1)
         tc = state.get("theta_c")
         if tc is None:
-            tc = norm.theta_to_unit(true.sample_workspace(1, g)[0]).expand(S, 1, -1)
+            tc = norm.theta_to_unit(getattr(true, "model", true).sample_workspace(1, g)[0]).expand(S, 1, -1)
+        if rendered:
+            trial.track((S, 1))
+            before = learner.state_dict()
         r = learner.reach(u, trial, criterion, tc, 1)
         learner.adapt(u, r, trial, criterion, tc)
+        if rendered:
+            bad = trial.tainted[:, 0]  # [S] (host sync: the plant renders on the host)
+            if bool(bad.any()):
+                restore_seeds(learner.state, before, bad)
+                learner.state_changed()
+            state["undone"] = state.get("undone", 0) + int(bad.sum())
+            state["seed_trials"] = state.get("seed_trials", 0) + S
         state["theta_c"] = r.theta[-1]  # lazy arm
 
 
 def sim2real(settings: Settings = Settings(), dtype=torch.float32, log=print, command: str = "") -> Dict:
-    """(a)-(d) of the module docstring -> a dict of every figure (see report_markdown)."""
+    """(a)-(e) of the module docstring -> a dict of every figure (see report_markdown)."""
     s = settings
     s.check()
     t_start = time.perf_counter()
-    nominal = Plant.default(dtype=dtype)
-    true = make_true_plant(nominal, link_mm=s.link_mm, joint_offset_deg=s.joint_offset_deg,
-                           camera_shift_mm=s.camera_shift_mm, camera_rot_deg=s.camera_rot_deg,
-                           noise_px=s.noise_px, round_px=s.round_px,
-                           generator=torch.Generator().manual_seed(s.plant_seed))
-    cal, cams = calibrated_plant(true, nominal, s.n_calib, s.seed, s.calib_world, log)
+    if s.real == "rendered":  # `true`: the rendered plant's analytic twin (its rig), `real`: pybullet's
+        from .render import calibration_detections
+
+        nominal, real, imperfection = rendered_plants(s, dtype)
+        true = real.model
+        # world points: pybullet's link state of the LED (= the URDF's FK to 1e-4 mm: calib_world moot)
+        cal, cams = calibrated_plant(true, nominal, s.n_calib, s.seed, s.calib_world, log,
+                                     detections=lambda n, g: calibration_detections(real, n, g))
+    else:
+        nominal = Plant.default(dtype=dtype)
+        true = make_true_plant(nominal, link_mm=s.link_mm, joint_offset_deg=s.joint_offset_deg,
+                               camera_shift_mm=s.camera_shift_mm, camera_rot_deg=s.camera_rot_deg,
+                               noise_px=s.noise_px, round_px=s.round_px,
+                               generator=torch.Generator().manual_seed(s.plant_seed))
+        real, imperfection = true, true.imperfection
+        cal, cams = calibrated_plant(true, nominal, s.n_calib, s.seed, s.calib_world, log)
     th = nominal.sample_joints(20_000, torch.Generator().manual_seed(7))
     th = th[true.valid(true.position(th)) & nominal.valid(nominal.position(th))]
     calib = {"cameras": cams,
@@ -216,8 +311,8 @@ def sim2real(settings: Settings = Settings(), dtype=torch.float32, log=print, co
         if not torch.equal(a, b):
             raise ConfigError("the true plant must have the calibrated model's limits and image size")
     trained = run.learner
-    uplant = UnitPlant(true, limiter=trained.limiter, normaliser=cal.normaliser)  # the network's units
-    targets, paths = deployment_tasks(true, s.n_targets, s.n_path, s.seed)
+    uplant = UnitPlant(real, limiter=trained.limiter, normaliser=cal.normaliser)  # the network's units
+    targets, paths = deployment_tasks(real, s.n_targets, s.n_path, s.seed)
     # the same network on the calibrated model itself, for reference (what simulation promises)
     ref_targets = dict(targets, u=cal.image(targets["theta"]))
     ref = deployment_metrics(trained, UnitPlant(cal, limiter=trained.limiter), ref_targets, {}, s.criterion,
@@ -240,13 +335,48 @@ def sim2real(settings: Settings = Settings(), dtype=torch.float32, log=print, co
                 continue
             r = deployment_metrics(learner, uplant, targets, paths, s.criterion, s.max_fine, s.threshold_px,
                                    30_000 + s.seed, s.tracking)
+            if "seed_trials" in state:  # rendered: the share of (seed, trial)s whose adapt was undone
+                r["trials_undone_share"] = state["undone"] / state["seed_trials"]
             rows[mode].append({"trials": n, **r})
             log(f"{mode} N={n}: coarse {r['coarse_px']:.1f} px, 1 fine {r['fine1_px']:.2f} px, steps to 1 px "
                 f"{r['steps_1px_mean_capped']:.1f} ({100 * r['reach_1px_frac']:.0f} %), circle {r['circle_px']:.2f} px, "
                 f"line {r['line_px']:.2f} px")
-    return {"settings": {**asdict(s), "trials": trials, "modes": list(s.modes)}, "command": command,
-            "imperfection": true.imperfection, "calibration": calib, "train_seconds": run.train_seconds,
-            "reference_calibrated": ref, "rows": rows, "wall_seconds": time.perf_counter() - t_start}
+    ref_ibvs = None
+    if s.ibvs:  # (e) the model-based reference, the same calibrated model, nothing learnt online
+        from .learners import build_learner
+
+        ibvs = build_learner("ibvs", 1, 1, cal.n_joints, cal.device, cal.dtype)
+        ibvs.init_state([torch.Generator().manual_seed(s.seed)])
+        ibvs.set_model(cal)
+        ref_ibvs = deployment_metrics(ibvs, uplant, targets, paths, s.criterion, s.max_fine, s.threshold_px,
+                                      30_000 + s.seed, s.tracking)
+        log(f"ibvs on the calibrated model: 1 fine {ref_ibvs['fine1_px']:.2f} px, circle {ref_ibvs['circle_px']:.2f} px, "
+            f"line {ref_ibvs['line_px']:.2f} px")
+    out = {"settings": {**asdict(s), "trials": trials, "modes": list(s.modes)}, "command": command,
+           "imperfection": imperfection, "calibration": calib, "train_seconds": run.train_seconds,
+           "reference_calibrated": ref, "reference_ibvs": ref_ibvs, "rows": rows,
+           "wall_seconds": time.perf_counter() - t_start}
+    if s.real == "rendered":
+        out["rendered"] = {"arm": s.arm, "led_offset_m": real.led_offset, "renders": real.scene.renders,
+                           "render_seconds": real.scene.render_seconds, "renders_per_second": real.renders_per_second,
+                           "looks": real.looks, "looks_unseen_share": real.unseen_share}
+    return out
+
+
+def rendered_plants(s: Settings, dtype=torch.float32):
+    """real=rendered: (the nominal model: the arm's URDF with its LED link, the default rig; the
+    rendered plant (vmc_torch.render.RenderedPlant), its cameras placed off the default rig by
+    camera_shift_mm / camera_rot_deg as imperfect.make_true_plant draws them (plant_seed); that
+    draw's record)."""
+    from .render import RenderedPlant, arm_config, led_robot
+
+    arm = arm_config(s.arm)
+    nominal = Plant.from_config(led_robot(arm, arm["led_offset"]), StereoRig.default().to_config(), {}, dtype=dtype)
+    placed = make_true_plant(nominal, link_mm=0.0, joint_offset_deg=0.0, camera_shift_mm=s.camera_shift_mm,
+                             camera_rot_deg=s.camera_rot_deg, noise_px=0.0, round_px=False,
+                             generator=torch.Generator().manual_seed(s.plant_seed))
+    real = RenderedPlant.build(arm, placed.rig.to_config(), {}, dtype=dtype)
+    return nominal, real, placed.imperfection
 
 
 # ------------------------------------------------------------------------------------------ report
@@ -287,6 +417,9 @@ def report_markdown(result: Dict) -> str:
                  f"±{imp['camera_shift_mm']:g} mm | "
                  + ", ".join(f"{cd.get(k + '_deg', 0):+.1f}" for k in ("rx", "ry", "rz")) + " deg; "
                  + ", ".join(f"{cd.get(k + '_mm', 0):+.0f}" for k in ("tx", "ty", "tz")) + " mm |")
+    if getattr(args, "real", "imperfect") == "rendered":
+        L.append(f"| the arm, the sensor | pybullet's rendering of `{args.arm}` (vmc_torch.render): the URDF's links and "
+                 "joint zeros, the LED's measured centroid (no added noise) | |")
     L += [f"| sensor | {imp['noise_px']:g} px Gaussian centroid noise, rounding {'on' if imp['round_px'] else 'off'} | |",
           "", f"Mean distance between true and nominal models over uniform joint draws: "
           f"{calib['gap_mm']:.1f} mm at the end effector, {calib['gap_px']:.1f} px in the images "
@@ -318,21 +451,36 @@ def report_markdown(result: Dict) -> str:
           "sub-cluster's Jacobian); **anchor** = `learner.adapt` with `online_anchor_eta` > 0 (the coarse "
           f"error of each trial shifts the image anchors v^j of similar sub-clusters around the winner, rate "
           f"{args.anchor_eta:g}, lattice width {args.anchor_sigma:g}; no extra robot move).", ""]
+    head = ["| online trials | coarse px | 1 fine step px (median) | noise-free px | mm | steps to 1 px median / mean / capped | reach 1 px | circle px | line px |",
+            "|---|---|---|---|---|---|---|---|---|"]
+
+    def row(n, r):
+        return (f"| {n} | {fmt(r['coarse_px'])} | {fmt(r['fine1_px'])} ({fmt(r['fine1_px_median'])}) | {fmt(r['fine1_clean_px'])} | "
+                f"{fmt(r['fine1_mm'])} | {fmt(r['steps_1px_median'], 0)} / {fmt(r['steps_1px_mean'])} / {fmt(r['steps_1px_mean_capped'])} | "
+                f"{100 * r['reach_1px_frac']:.0f} % | {fmt(r['circle_px'])} ({fmt(r['circle_px_from2'])}) | "
+                f"{fmt(r['line_px'])} ({fmt(r['line_px_from2'])}) |")
+
     for mode, rows in results.items():
-        L += [f"**{mode}**", "",
-              "| online trials | coarse px | 1 fine step px (median) | noise-free px | mm | steps to 1 px median / mean / capped | reach 1 px | circle px | line px |",
-              "|---|---|---|---|---|---|---|---|---|"]
+        L += [f"**{mode}**", ""] + head
         for n, r in rows:
-            L.append(f"| {n} | {fmt(r['coarse_px'])} | {fmt(r['fine1_px'])} ({fmt(r['fine1_px_median'])}) | {fmt(r['fine1_clean_px'])} | "
-                     f"{fmt(r['fine1_mm'])} | {fmt(r['steps_1px_median'], 0)} / {fmt(r['steps_1px_mean'])} / {fmt(r['steps_1px_mean_capped'])} | "
-                     f"{100 * r['reach_1px_frac']:.0f} % | {fmt(r['circle_px'])} ({fmt(r['circle_px_from2'])}) | "
-                     f"{fmt(r['line_px'])} ({fmt(r['line_px_from2'])}) |")
+            L.append(row(n, r))
         if rows and rows[0][1].get("circle_px_true") is not None:  # tracking mode: where the arm really is
             L += ["", "Noise-free px on the true arm (circle / line) and the largest joint step between points (rad), by "
                   "trial count: " + "; ".join(f"{n}: {fmt(r['circle_px_true'], 2)} / {fmt(r['line_px_true'], 2)} px, "
                                                f"{fmt(r['circle_max_joint_step_rad'], 3)} / {fmt(r['line_max_joint_step_rad'], 3)} rad"
                                                for n, r in rows) + "."]
+        if rows and "targets_lost_share" in rows[0][1]:  # rendered: what occlusion dropped
+            L += ["", "Occlusion (a look whose LED was not seen: dropped, never a number), by trial count: " + "; ".join(
+                f"{n}: targets {100 * r['targets_lost_share']:.0f} %, circle points {100 * r['circle_points_dropped_share']:.0f} %, "
+                f"line points {100 * r['line_points_dropped_share']:.0f} %"
+                + (f", trials undone {100 * r['trials_undone_share']:.1f} %" if "trials_undone_share" in r else "")
+                for n, r in rows) + "."]
         L.append("")
+    ib = result.get("reference_ibvs")
+    if ib:
+        L += ["**ibvs**, the model-based reference on the same calibrated model (IK to the triangulated target, "
+              "then Eq. (28) with the model's image Jacobian; nothing learnt online; paths a reach per point)", ""]
+        L += head + [row("-", ib), ""]
     first = next(iter(results.values()))[0]
     n0 = first[0]
     first = first[1]
