@@ -3,9 +3,10 @@
     python scripts/render_check.py [--n 500] [--seed 0] [--arms powercube iiwa panda]
         [--out results/rendered_check.json] [--figure results/rendered_arms.png]
 
-For each arm (vmc_torch.render.ARMS) draws n random configurations in the workspace box that the
-analytic rig sees, renders both cameras of the default rig (kappa1 applied to the measurement),
-and compares the LED's measured centroid with the analytic projection of the same point.
+For each arm (vmc_torch.render.ARMS) draws random configurations in the workspace box that the
+analytic rig sees until n of them have the LED seen in both rendered images too (the default rig,
+kappa1 applied to the measurement; drawn vs seen reported), and compares the LED's measured
+centroid with the analytic projection of the same point for those n.
 Writes the statistics (px, 4-D norm and per image; mm of pybullet's link state vs vmc_torch's FK;
 renders per second; share not seen) as JSON, and a figure: one rendered frame per camera and arm,
 the measured centroid marked (circle) next to the analytic projection (cross).

@@ -30,10 +30,12 @@ def test_centroid_matches_fk_and_tsai(arm, n):
     # robot.py + camera.py say the LED is (the half-pixel convention alone is a 0.7 px error)
     plant = RenderedPlant.build(arm_config(arm), default_camera(), {}, dtype=torch.float64)
     out = check_against_model(plant, n, torch.Generator().manual_seed(3))
-    assert out["seen"] >= n // 2
+    # n seen configurations compared (drawn until then); every draw up to the n-th seen one counted
+    assert out["seen"] == n == out["px"].numel() and n <= out["drawn"] <= plant.looks
+    assert plant.looks - plant.unseen >= n and out["drawn"] - n <= plant.unseen
     assert float(out["mm"].max()) < 1e-3  # pybullet's link state = vmc_torch's FK (mm)
     assert float(out["px"].mean()) <= 0.3 and float(out["px"].max()) <= 1.0, out["px"]
-    assert plant.scene.renders == 2 * n
+    assert plant.scene.renders == 2 * plant.looks
 
 
 def test_kappa1_is_applied_to_the_measurement(powercube):

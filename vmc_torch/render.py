@@ -543,22 +543,38 @@ def arm_config(name: str) -> dict:
 
 
 def check_against_model(plant: RenderedPlant, n: int, generator: Optional[torch.Generator] = None) -> dict:
-    """The world model checked against the simulator: n random configurations in the box that the
-    analytic twin sees; for those whose rendered LED is seen in both images, the measured centroid
-    against vmc_torch's FK + Tsai projection of the same point. -> {"drawn": n, "seen": int,
-    "px": [seen] 4-D norm (px), "px_image": [seen, 2] per camera (px), "mm": [seen] pybullet's
-    LED position vs vmc_torch's FK (mm)} (tensors float64)."""
-    theta, _ = plant.model.sample_where(n, plant.model.valid, generator, what="lands in the box and both images",
-                                        caller="check_against_model")
-    theta = theta.to(torch.float64)
-    u, x, seen = plant.look(theta)
+    """The world model checked against the simulator: random configurations in the box that the
+    analytic twin sees are drawn until n of them have their rendered LED seen in both images too
+    (occlusion by the arm: the others are counted, not compared); for those n, the measured
+    centroid against vmc_torch's FK + Tsai projection of the same point. -> {"drawn": draws up to
+    the n-th seen one, "seen": n, "px": [n] 4-D norm (px), "px_image": [n, 2] per camera (px),
+    "mm": [n] pybullet's LED position vs vmc_torch's FK (mm)} (tensors float64)."""
+    if isinstance(n, bool) or int(n) != n or n < 1:
+        raise ConfigError(f"check_against_model needs n >= 1 configurations, got {n}")
+    parts, drawn, need, tries = [], 0, int(n), 0
+    while need > 0:  # rendered in batches; the draws after the n-th seen one are not counted
+        theta, _ = plant.model.sample_where(need + need // 4 + 4, plant.model.valid, generator,
+                                            what="lands in the box and both images", caller="check_against_model")
+        theta = theta.to(torch.float64)
+        u, x, seen = plant.look(theta)
+        upto = int(torch.searchsorted(seen.cumsum(0), torch.tensor(need))) + 1 if int(seen.sum()) >= need else len(seen)
+        drawn += upto
+        keep = seen.clone()
+        keep[upto:] = False
+        parts.append((theta[keep], u[keep], x[keep]))
+        need -= int(keep.sum())
+        tries += 1
+        if tries > 50 and need == n:
+            raise ConfigError("check_against_model: the LED is never seen in both rendered images; "
+                              "check led_offset and led_radius")
+    theta, u, x = (torch.cat([q[i] for q in parts]) for i in range(3))
     with torch.no_grad():
         x_model = plant.model.robot.position(theta.to(plant.dtype)).to(torch.float64)
         u_model = plant.model.rig.project(x_model.to(plant.dtype)).to(torch.float64)
-    d = (u.to(torch.float64) - u_model)[seen]
-    return {"drawn": int(n), "seen": int(seen.sum()), "px": d.norm(dim=-1),
+    d = u.to(torch.float64) - u_model
+    return {"drawn": drawn, "seen": int(theta.shape[0]), "px": d.norm(dim=-1),
             "px_image": torch.stack([d[:, :2].norm(dim=-1), d[:, 2:].norm(dim=-1)], -1),
-            "mm": 1000 * (x.to(torch.float64) - x_model)[seen].norm(dim=-1)}
+            "mm": 1000 * (x.to(torch.float64) - x_model).norm(dim=-1)}
 
 
 # ---------------------------------------------------------------------------------------------
