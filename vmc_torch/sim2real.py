@@ -216,7 +216,8 @@ def deployment_metrics(learner, uplant: UnitPlant, targets, paths, criterion: st
                 out[f"{name}_points_dropped_share"] = 1.0 - keep.numel() / extra["unseen"].shape[1]
                 first = keep != 0
                 extra["pixel_true"] = extra["pixel_true"][:, keep]
-            out[f"{name}_px_true"] = float(extra["pixel_true"].mean())  # noise-free: where the arm really is
+            # noise-free: where the arm really is
+            out[f"{name}_px_true"] = float(extra["pixel_true"].mean()) if extra["pixel_true"].numel() else float("nan")
             out[f"{name}_max_joint_step_rad"] = float((th[:, 1:] - th[:, :-1]).abs().max())
         elif rendered:  # pipeline.track's work, keeping which points had an unseen look
             x = pts.to(device=true.device, dtype=true.dtype)
@@ -227,6 +228,9 @@ def deployment_metrics(learner, uplant: UnitPlant, targets, paths, criterion: st
             first = keep != 0
         else:
             te, _ = pipeline.track(learner, noisy, pts, criterion, 1, False, False, 1.0)
+        if te["pixel"].shape[-1] == 0:  # rendered: every point had an unseen look
+            out.update({f"{name}_{k}": float("nan") for k in ("px", "px_from2", "px_p95", "coarse_px", "px_true")})
+            continue
         px = te["pixel"][1]  # [S, P] seen px after the one fine step
         out[f"{name}_px"] = float(px.mean())
         out[f"{name}_px_from2"] = float(px[:, first].mean())  # without the first point (from theta = 0)

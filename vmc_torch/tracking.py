@@ -231,10 +231,8 @@ class _Sight:
 def seen_points(errors: Dict[str, torch.Tensor], unseen: torch.Tensor):
     """A path's errors (a reach_errors dict, points on metrics.TARGET_DIM) at the points no seed
     had an unseen look at (unseen [S, P] bool; robot_moves kept whole: a cost, not an error).
-    -> (errors there, kept point indices [P'])."""
+    -> (errors there, kept point indices [P'], possibly none)."""
     keep = (~unseen.any(dim=0)).nonzero().squeeze(-1)
-    if keep.numel() == 0:
-        raise DataError(f"every one of the path's {unseen.shape[1]} points had a look whose LED was not seen")
     return {k: v if k == "robot_moves" else v.index_select(TARGET_DIM[k], keep.to(v.device))
             for k, v in errors.items()}, keep
 
@@ -784,6 +782,9 @@ def trajectory_report(errors, theta: torch.Tensor, extra: Dict, report_step: int
     keep = None
     if unseen is not None:
         errors, keep = seen_points(errors, unseen)
+        if keep.numel() == 0:
+            raise DataError(f"every one of the path's {unseen.shape[1]} points had a look whose LED was not seen "
+                            "(for some seed): no figure to give")
     r = criterion_report(errors, report_step)
     k = r["report_step"]
     mm = errors["cartesian_mm"][k]
