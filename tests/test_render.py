@@ -312,3 +312,35 @@ def test_sim2real_through_the_rendered_plant():
     assert out["reference_ibvs"]["final_px"] < 1.0  # the exact arm, a calibrated rig: IBVS converges
     assert out["rendered"]["renders"] > 0 and out["rendered"]["looks"] * 2 == out["rendered"]["renders"]
     assert "ibvs" in report_markdown(out)
+
+
+def test_evaluate_a_path_on_the_rendered_plant(tmp_path):
+    # the entry points end to end: a tiny network whose end point is the LED, then an ellipse on the
+    # rendered plant; results.json gives the points kept and dropped, and the errors are over the
+    # kept ones only (the CSV has every point: the arm went there)
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])}
+
+    def run(module, *args):
+        proc = subprocess.run([sys.executable, "-m", module, *args], cwd=tmp_path, capture_output=True, text=True,
+                              timeout=300, env=env)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+
+    run("vmc_torch.train", "model=sc", "n_seeds=1", "data.n_train=1500", "model.lattice=[4,4,4]", "eval.n_test=20",
+        "plant.led_offset=[0,0,0.03]", "compile=false", "workers=1", "log.progress=false", "log.figures=false",
+        "log.tensorboard=false", f"hydra.run.dir={tmp_path / 'train'}")
+    run("vmc_torch.evaluate", f"checkpoint={tmp_path / 'train' / 'checkpoint.safetensors'}", "deploy=rendered",
+        "task=ellipse", "task.n_points=24", "criterion=la", f"hydra.run.dir={tmp_path / 'eval'}")
+    out = json.loads((tmp_path / "eval" / "results.json").read_text())
+    occ = out["tasks"]["ellipse"]["la"]["occlusion"]
+    assert occ["points_kept"] == round(24 * (1 - occ["points_dropped_share"])) and occ["points_kept"] >= 1
+    assert out["deploy"]["points_dropped_share"] == {"la": occ["points_dropped_share"]}
+    assert "unseen_note" not in out["deploy"] and out["deploy"]["renders"] == 2 * out["deploy"]["looks"]
+    rows = (tmp_path / "eval" / "trajectory_ellipse_la.csv").read_text().strip().splitlines()
+    assert len(rows) == 1 + 24
