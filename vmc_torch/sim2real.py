@@ -430,9 +430,12 @@ def report_markdown(result: Dict) -> str:
           f"(nominal model vs true plant, noise-free); calibrated model vs true plant: "
           f"{calib['gap_cal_px']:.1f} px.", "",
           "### Calibration (Tsai, vmc_torch.calibration.calibrate)", "",
-          f"{args.n_calib} LED positions per camera, pixels measured by the true cameras (noise as above); world "
-          f"coordinates from the arm's **{'nominal model (what a lab has)' if args.calib_world == 'model' else 'true positions (exact external measurement)'}**. "
-          "Reprojection errors are Euclidean per camera (px); held-out: 200 fresh positions of the same kind.", "",
+          (f"{args.n_calib} LED positions per camera, pixels the LED's centroid in pybullet's images; world coordinates "
+           "from **pybullet's link state of the LED** (= the URDF's FK to 1e-4 mm). "
+           if getattr(args, "real", "imperfect") == "rendered" else
+           f"{args.n_calib} LED positions per camera, pixels measured by the true cameras (noise as above); world "
+           f"coordinates from the arm's **{'nominal model (what a lab has)' if args.calib_world == 'model' else 'true positions (exact external measurement)'}**. ")
+          + "Reprojection errors are Euclidean per camera (px); held-out: 200 fresh positions of the same kind.", "",
           "| camera | fit mean / max (px) | held-out mean / max (px) | eye error calibrated (mm) | eye error nominal (mm) | rotation error calibrated / nominal (deg) |",
           "|---|---|---|---|---|---|"]
     for c in calib["cameras"]:
