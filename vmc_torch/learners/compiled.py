@@ -38,6 +38,10 @@ from ..errors import ConfigError
 # grows kernels whose code is exponential in the joints.  Materialising after 4 reads keeps the
 # kernels small (compile time) at the same per-step time.  A documented inductor option.
 INDUCTOR_OPTIONS = {"realize_opcount_threshold": 4}
+# The CPU graph's wrapper in C++ instead of Python (a documented inductor option): the step calls
+# dozens of small kernels, and the Python wrapper's per-kernel cost was most of a 10-seed step
+# (sc, late in training: 1.39 -> 0.77 ms a step; kernels and numbers unchanged).  GPUs: defaults.
+CPU_OPTIONS = {"cpp_wrapper": True}
 RECOMPILE_LIMIT = 64  # shapes one step may be compiled for in a process (dynamo's default is 8)
 COMPILE_SETTINGS = ("true", "false", "auto")
 # training steps per compiled call where the learner does not look ahead: k steps in one graph
@@ -180,7 +184,7 @@ def compile_function(fn: Callable, device, fallback: str, log=None, backend: str
         if why is not None:
             (log or _warn)(f"compile=true: {why}; {fallback}")
             return None
-        options = dict(INDUCTOR_OPTIONS)
+        options = dict(INDUCTOR_OPTIONS, **(CPU_OPTIONS if torch.device(device).type == "cpu" else {}))
     _configure()
     return torch.compile(fn, fullgraph=True, dynamic=dynamic, backend=backend, options=options)
 
