@@ -56,8 +56,8 @@ for name in ("line", "circle"):
                 continue
             v = int(seg[r, c])
             body, link = (v & ((1 << 24) - 1), (v >> 24) - 1) if v >= 0 else (-1, -2)
-            name = pb.getJointInfo(real.scene.arm, link, physicsClientId=real.scene.client)[12].decode() if link >= 0 else "base"
-            what = "led" if body == real.scene.led else (f"arm link {name}" if body == real.scene.arm else "background")
+            link_name = pb.getJointInfo(real.scene.arm, link, physicsClientId=real.scene.client)[12].decode() if link >= 0 else "base"
+            what = "led" if body == real.scene.led else (f"arm link {link_name}" if body == real.scene.arm else "background")
             causes[(bool(unseen[p]), k, what)] += 1
     out[name] = {"unseen_points": int(unseen.sum()), "points": int(unseen.numel()),
                  "px_kept": float(e["pixel"][1, 0][~unseen].mean()) if bool((~unseen).any()) else None,
