@@ -57,3 +57,26 @@ def test_workers_change_no_number_compiled(plant, name):
     a, b = one.learner.state_dict(), two.learner.state_dict()
     for k in a:
         assert torch.equal(a[k], b[k]), f"{name} compiled: {k} differs between workers=1 and workers=2"
+
+
+MAP_FORKED = r"""
+import os, signal, sys
+from vmc_torch import pipeline
+signal.signal(signal.SIGTERM, lambda signum, frame: None)  # a handler that swallows SIGTERM
+def where(k):
+    return k * k, signal.getsignal(signal.SIGTERM) is signal.SIG_DFL, os.getpid() != PARENT
+PARENT = os.getpid()
+out = pipeline.map_forked(where, [(k,) for k in range(5)], 2)
+print([o[0] for o in out], all(o[1] for o in out), all(o[2] for o in out))
+"""
+
+
+def test_map_forked_ends_its_workers_whatever_sigterm_handler_they_inherit():
+    # a pool ended by terminate() waited for ever on a worker whose inherited Python-level SIGTERM
+    # handler did not end it: the map must return, each worker on the default SIGTERM action
+    import subprocess
+    import sys
+
+    run = subprocess.run([sys.executable, "-c", MAP_FORKED], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.split() == ["[0,", "1,", "4,", "9,", "16]", "True", "True"]

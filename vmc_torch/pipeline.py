@@ -18,7 +18,7 @@ import sys
 import time
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Dict, List, Mapping, Optional, Sequence
+from typing import Callable, Dict, List, Mapping, Optional, Sequence
 
 import torch
 
@@ -143,8 +143,7 @@ def train(plant: Plant, model: Mapping, seeds: Sequence[int], n_train: int, *, n
                 parts = [_as_part(_run_batch(b, progress and i == 0)) for i, b in enumerate(batches)]
             data_seconds, compile_seconds = sum(p[2] for p in parts), sum(p[3] for p in parts)
         else:  # fork: the workers share the plant as it is (nothing is re-imported or pickled)
-            with multiprocessing.get_context("fork").Pool(n_workers) as pool:
-                parts = pool.starmap(_train_shard, [(b, progress and i == 0) for i, b in enumerate(batches)])
+            parts = map_forked(_train_shard, [(b, progress and i == 0) for i, b in enumerate(batches)], n_workers)
             data_seconds, compile_seconds = max(p[2] for p in parts), max(p[3] for p in parts)
     finally:
         _FORKED.clear()
@@ -251,6 +250,29 @@ def join_seeds(plant: Plant, model: Mapping, n_train: int, shards: Sequence[Sequ
 
 
 _FORKED: Dict = {}  # what the forked shard workers read (set just before the pool starts)
+
+
+def map_forked(fn: Callable, args: Sequence[tuple], workers: int) -> list:
+    """[fn(*a) for a in args] in `workers` forked processes (they share this one's objects as they
+    are).  Done, the pool is closed and joined (its workers end on their own); on an error it is
+    terminated.  A worker ends on SIGTERM outside a batch whatever thread the signal lands on: a
+    Python-level handler inherited from the main process runs only in a worker's main thread,
+    which may sit blocked on the pool's queue, and terminate() then waited on it for ever."""
+    pool = multiprocessing.get_context("fork").Pool(workers, initializer=_default_sigterm)
+    try:
+        out = pool.starmap(fn, args)
+        pool.close()
+    except BaseException:
+        pool.terminate()
+        raise
+    finally:
+        pool.join()
+    return out
+
+
+def _default_sigterm() -> None:
+    """A pool worker's SIGTERM: the default action (a batch sets its own while it trains)."""
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 def _warm_up_in_background(batches: Sequence[Sequence[int]]):
@@ -482,8 +504,7 @@ def evaluate_isolated(learner: Learner, plant: Plant, n_test: int, criteria: Seq
             with batch_threads(plant.device):
                 parts = [_evaluate_batch(b) for b in batches]
         else:  # fork: the workers share the learner and plant as they are
-            with multiprocessing.get_context("fork").Pool(n_workers) as pool:
-                parts = pool.map(_evaluate_shard, batches)
+            parts = map_forked(_evaluate_shard, [(b,) for b in batches], n_workers)
     finally:
         _FORKED.clear()
     return {c: {k: torch.cat([p[c][k] for p in parts], dim=TARGET_DIM[k] - 1) for k in parts[0][c]} for c in parts[0]}
