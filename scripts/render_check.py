@@ -72,6 +72,8 @@ def main() -> None:
     ap.add_argument("--out", default="results/rendered_check.json")
     ap.add_argument("--figure", default="results/rendered_arms.png")
     args = ap.parse_args()
+    if args.n < 1:  # (argparse's own one-line error, exit 2)
+        ap.error(f"--n must be >= 1 configurations per arm, got {args.n}")
     camera = StereoRig.default().to_config()
     out, plants = {}, {}
     for name in args.arms:
