@@ -80,3 +80,20 @@ def test_map_forked_ends_its_workers_whatever_sigterm_handler_they_inherit():
     run = subprocess.run([sys.executable, "-c", MAP_FORKED], capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stderr
     assert run.stdout.split() == ["[0,", "1,", "4,", "9,", "16]", "True", "True"]
+
+
+@pytest.mark.skipif(compile_support("cpu") is not None, reason=f"inductor cannot compile here: {compile_support('cpu')}")
+@pytest.mark.parametrize("name", ("ksom", "sc"))
+def test_batch_mates_change_no_number_compiled(plant, name):
+    """A seed's compiled network does not depend on the seeds batched with it: seed 5 alone and
+    in the batch 3-6 (a kernel's vector body and scalar tail rounded differently, so the rows a
+    seed had in the batch chose its arithmetic)."""
+    model = {"name": name, "lattice": [3, 3, 3]}
+    alone = pipeline.train(plant, model, [5], 400, compile="true")
+    mates = pipeline.train(plant, model, [3, 4, 5, 6], 400, seeds_per_batch=4, compile="true")
+    assert alone.compiled and mates.compiled
+    a, b = alone.learner.state_dict(), mates.learner.select_seeds([2]).state_dict()
+    for k in a:
+        n = min(a[k].shape[2], b[k].shape[2]) if a[k].dim() > 2 else None  # banks of another capacity
+        x, y = (a[k][:, :, :n], b[k][:, :, :n]) if n else (a[k], b[k])
+        assert torch.equal(x, y), f"{name} compiled: {k} of seed 5 differs alone and in the batch 3-6"

@@ -41,7 +41,12 @@ INDUCTOR_OPTIONS = {"realize_opcount_threshold": 4}
 # The CPU graph's wrapper in C++ instead of Python (a documented inductor option): the step calls
 # dozens of small kernels, and the Python wrapper's per-kernel cost was most of a 10-seed step
 # (sc, late in training: 1.39 -> 0.77 ms a step; kernels and numbers unchanged).  GPUs: defaults.
-CPU_OPTIONS = {"cpp_wrapper": True}
+# Scalar CPU kernels (cpp.simdlen 0: no vector ISA): inductor runs a kernel's last few elements
+# in a scalar loop beside its vector body where masks are many, and the two round differently
+# (vector and scalar sin, exp, sums), so the rows a seed has in its batch chose its arithmetic
+# and a seed's network depended on its batch-mates.  Scalar, every element takes one formulation
+# (a 10-seed sc step 0.90 -> 1.09 ms; cold compiles ~1.5x shorter).
+CPU_OPTIONS = {"cpp_wrapper": True, "cpp.simdlen": 0}
 RECOMPILE_LIMIT = 64  # shapes one step may be compiled for in a process (dynamo's default is 8)
 COMPILE_SETTINGS = ("true", "false", "auto")
 # training steps per compiled call where the learner does not look ahead: k steps in one graph
