@@ -243,7 +243,8 @@ class Robot:
         except Exception as e:
             raise RobotError(f"malformed URDF {path}: {_one_line(e)}") from None
 
-        frames = chain._serial_frames
+        # the serial chain's frames root to end link (its names in DFS order: the path, one frame each)
+        frames = [chain.find_frame(name) for name in chain.get_frame_names(exclude_fixed=False)]
         movable = [f.joint for f in frames if f.joint.joint_type != "fixed"]
         joint_names = [j.name for j in movable]
         if joint_names != chain.get_joint_parameter_names():  # serial chain: DFS order = path order
