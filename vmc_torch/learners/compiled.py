@@ -45,7 +45,7 @@ INDUCTOR_OPTIONS = {"realize_opcount_threshold": 4}
 # in a scalar loop beside its vector body where masks are many, and the two round differently
 # (vector and scalar sin, exp, sums), so the rows a seed has in its batch chose its arithmetic
 # and a seed's network depended on its batch-mates.  Scalar, every element takes one formulation
-# (a 10-seed sc step 0.90 -> 1.09 ms; cold compiles ~1.5x shorter).
+# (a 10-seed sc step 0.90 -> 1.09 ms; a cold compile about a third shorter).
 CPU_OPTIONS = {"cpp_wrapper": True, "cpp.simdlen": 0}
 RECOMPILE_LIMIT = 64  # shapes one step may be compiled for in a process (dynamo's default is 8)
 COMPILE_SETTINGS = ("true", "false", "auto")
