@@ -92,8 +92,10 @@ def test_batch_mates_change_no_number_compiled(plant, name):
     alone = pipeline.train(plant, model, [5], 400, compile="true")
     mates = pipeline.train(plant, model, [3, 4, 5, 6], 400, seeds_per_batch=4, compile="true")
     assert alone.compiled and mates.compiled
-    a, b = alone.learner.state_dict(), mates.learner.select_seeds([2]).state_dict()
+    seed5 = mates.learner.select_seeds([2])
+    for lr in (alone.learner, seed5):
+        lr.compact()  # banks cut to the seed's own live slots (the batch's capacity is its largest seed's)
+    a, b = alone.learner.state_dict(), seed5.state_dict()
+    assert a.keys() == b.keys()
     for k in a:
-        n = min(a[k].shape[2], b[k].shape[2]) if a[k].dim() > 2 else None  # banks of another capacity
-        x, y = (a[k][:, :, :n], b[k][:, :, :n]) if n else (a[k], b[k])
-        assert torch.equal(x, y), f"{name} compiled: {k} of seed 5 differs alone and in the batch 3-6"
+        assert torch.equal(a[k], b[k]), f"{name} compiled: {k} of seed 5 differs alone and in the batch 3-6"
