@@ -13,13 +13,15 @@ import collections
 import json
 import time
 
-import numpy as np
 import torch
-torch.set_num_threads(1)
+
 from vmc_torch import pipeline
+from vmc_torch.checkpoint import write_atomic
 from vmc_torch.render import RenderedUnitPlant, calibration_detections
 from vmc_torch.sim2real import Settings, calibrated_plant, deployment_tasks, rendered_plants
 from vmc_torch.tracking import TrackOptions, track_path
+
+torch.set_num_threads(1)
 
 ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 ap.add_argument("--out", default="results/rendered_sim2real_occlusion.json")
@@ -45,10 +47,7 @@ for name in ("line", "circle"):
         real.scene.set_joints(q)
         xl = real.scene.led_position()
         for k, cam in enumerate(real.scene.cameras):
-            _, _, _, _, seg = pb.getCameraImage(cam.width, cam.height, real.scene.views[k], real.scene.projections[k],
-                                                renderer=pb.ER_TINY_RENDERER, flags=pb.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX,
-                                                physicsClientId=real.scene.client)
-            seg = np.asarray(seg).reshape(cam.height, cam.width)
+            _, seg = real.scene.render(k, links=True)
             uv = real.model.rig.cameras[k].project(torch.as_tensor(xl, dtype=torch.float32)).tolist()
             c, r = int(uv[0]), int(uv[1])
             if not (0 <= c < cam.width and 0 <= r < cam.height):
@@ -63,6 +62,4 @@ for name in ("line", "circle"):
                  "px_kept": float(e["pixel"][1, 0][~unseen].mean()) if bool((~unseen).any()) else None,
                  "causes": {f"{'unseen' if a else 'seen'} point, camera {k}: {w}": n for (a, k, w), n in sorted(causes.items())}}
     print(name, json.dumps(out[name], indent=1), flush=True)
-from vmc_torch.checkpoint import write_atomic  # noqa: E402
-
 write_atomic(args.out, json.dumps(out, indent=1))

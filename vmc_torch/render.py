@@ -252,12 +252,15 @@ class LedScene:
         return np.asarray(pos, dtype=np.float64)
 
     # -- the cameras ----------------------------------------------------------------------------
-    def render(self, k: int):
-        """Camera k's image: (rgb [H, W, 3] uint8, segmentation [H, W] int: body id per pixel)."""
+    def render(self, k: int, links: bool = False):
+        """Camera k's image: (rgb [H, W, 3] uint8, segmentation [H, W] int: body id per pixel;
+        links: pybullet's body + ((link index + 1) << 24) per pixel instead, -1 where nothing)."""
         pb, cam = self.pb, self.cameras[k]
+        flags = pb.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX if links else 0
         t0 = time.perf_counter()
         _, _, rgb, _, seg = pb.getCameraImage(cam.width, cam.height, self.views[k], self.projections[k],
-                                              renderer=pb.ER_TINY_RENDERER, physicsClientId=self.client)
+                                              renderer=pb.ER_TINY_RENDERER, flags=flags,
+                                              physicsClientId=self.client)
         self.render_seconds += time.perf_counter() - t0
         self.renders += 1
         rgb = np.asarray(rgb, dtype=np.uint8).reshape(cam.height, cam.width, 4)[..., :3]
